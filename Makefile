@@ -1,0 +1,35 @@
+# The two commands of the README: `make demo` and `make test`. Everything else is a helper.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-$(shell cat setup.cfg pyproject.toml | cksum | cut -d' ' -f1)
+DEMO   ?= results/demo
+# -n: pytest-xdist workers (CI has 2 cores)
+JOBS   ?= 2
+
+.PHONY: demo test docs bench clean
+
+$(STAMP):
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first: the CPU 2.13.0 build on disk; a bare `torch` requirement would pull a CUDA build
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[render,dev]'
+	rm -f $(VENV)/.installed-*; touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/torchgesture demo --out $(DEMO)
+
+# pytest's exit code 5 ("no tests collected") is a failure here: a suite that runs nothing is broken.
+test: $(STAMP)
+	$(PY) -m pytest -n $(JOBS) -q
+	$(VENV)/bin/mkdocs build --strict --quiet --site-dir build/site
+
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict --site-dir build/site
+
+bench: $(STAMP)
+	$(PY) -m pip install -q -e '.[bench]'
+	$(PY) benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) build results .pytest_cache

@@ -1,0 +1,43 @@
+"""Shared fixtures: the real data beside the checkout, and small synthetic inputs."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Real recorded data (never copied into the repo): ../shared/data beside the checkout, or $TORCHGESTURE_DATA.
+SHARED_DATA = Path(os.environ.get("TORCHGESTURE_DATA", ROOT.parent / "shared" / "data"))
+
+torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"real data not found at {path} (set TORCHGESTURE_DATA or place ../shared/data beside the checkout)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    return _require(SHARED_DATA)
+
+
+@pytest.fixture(scope="session")
+def bandai1(shared_data) -> Path:
+    """Bandai-Namco dataset-1 BVH directory."""
+    return _require(shared_data / "bandai-namco" / "dataset-1" / "data")
+
+
+@pytest.fixture(scope="session")
+def bandai2(shared_data) -> Path:
+    """Bandai-Namco dataset-2 (waves) BVH directory."""
+    return _require(shared_data / "bandai-namco" / "dataset-2" / "data")
+
+
+@pytest.fixture(scope="session")
+def beat2(shared_data) -> Path:
+    """The BEAT2 sample directory (SMPL-X npz, WAV, TextGrid)."""
+    return _require(shared_data / "beat2-sample")

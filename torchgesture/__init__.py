@@ -1,0 +1,20 @@
+"""torchgesture: find prototypical gestures in motion capture from a few examples, relate them to
+discourse functions, and synthesize them from speech with a gesture-constrained DBN.
+
+The plain functions live in :mod:`torchgesture.functional`; the modules and estimators are
+exported here.
+"""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from .errors import FormatError, TorchGestureError
+from .features import ZNorm, resample
+from .io import Corpus, Session, Span, read_motion
+
+__all__ = [
+    "__version__",
+    "FormatError", "TorchGestureError",
+    "ZNorm", "resample",
+    "Corpus", "Session", "Span", "read_motion",
+]

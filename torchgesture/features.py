@@ -1,0 +1,109 @@
+"""Region features: corpus-wide z-normalisation and frame-rate conversion."""
+from __future__ import annotations
+
+import os
+from typing import Iterable
+
+import torch
+from torch import nn
+
+__all__ = ["ZNorm", "resample"]
+
+
+class ZNorm(nn.Module):
+    """Per-dimension z-normalisation fitted over a whole corpus, as the paper does.
+
+    ``fit`` takes every session's ``(T_i, D)`` tensor at once; the mean and standard deviation
+    are computed over all frames of all sessions in float64 (so a long corpus loses no precision).
+
+    Attributes:
+        mean_: ``(D,)`` mean.
+        std_: ``(D,)`` standard deviation (dimensions that never move get 1, so they pass through).
+
+    >>> z = ZNorm().fit([torch.tensor([[0.0, 10.0], [2.0, 10.0]])])
+    >>> z.transform(torch.tensor([[1.0, 10.0]]))
+    tensor([[0., 0.]])
+    >>> z.inverse_transform(torch.tensor([[1.0, 0.0]]))
+    tensor([[ 2., 10.]])
+    """
+
+    def __init__(self, eps: float = 1e-8):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean_", torch.empty(0))
+        self.register_buffer("std_", torch.empty(0))
+
+    def fit(self, sequences: Iterable[torch.Tensor]) -> "ZNorm":
+        n, total, total_sq = 0, None, None
+        for x in sequences:
+            x = torch.as_tensor(x, dtype=torch.float64)
+            if x.ndim != 2:
+                raise ValueError(f"ZNorm.fit expects (T, D) tensors, got shape {tuple(x.shape)}")
+            total = x.sum(0) if total is None else total + x.sum(0)
+            total_sq = (x * x).sum(0) if total_sq is None else total_sq + (x * x).sum(0)
+            n += x.shape[0]
+        if n == 0:
+            raise ValueError("ZNorm.fit needs at least one frame")
+        mean = total / n
+        var = (total_sq / n - mean * mean).clamp_min(0.0)
+        std = var.sqrt()
+        std = torch.where(std < self.eps, torch.ones_like(std), std)
+        self.mean_, self.std_ = mean.float(), std.float()
+        return self
+
+    def _check(self, x: torch.Tensor) -> None:
+        if self.mean_.numel() == 0:
+            raise RuntimeError("ZNorm is not fitted; call fit() first")
+        if x.shape[-1] != self.mean_.shape[0]:
+            raise ValueError(f"expected last dimension {self.mean_.shape[0]}, got {x.shape[-1]}")
+
+    def transform(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., D)`` → ``(..., D)`` z-scores."""
+        self._check(x)
+        return (x - self.mean_.to(x)) / self.std_.to(x)
+
+    def inverse_transform(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., D)`` z-scores → original units."""
+        self._check(x)
+        return x * self.std_.to(x) + self.mean_.to(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.transform(x)
+
+
+def resample(x: torch.Tensor, fps_in: float, fps_out: float, angles: bool = True) -> torch.Tensor:
+    """Change the frame rate of a ``(T, D)`` sequence by linear interpolation.
+
+    The output covers the same duration: ``round(T * fps_out / fps_in)`` frames sampled at
+    ``t = k / fps_out``. With ``angles=True`` (degrees), each channel is unwrapped before
+    interpolation and wrapped back, so a ±180° crossing is not smeared through zero.
+
+    >>> resample(torch.tensor([[0.0], [1.0], [2.0]]), 30, 60).squeeze(1)
+    tensor([0.0000, 0.5000, 1.0000, 1.5000, 2.0000, 2.0000])
+    """
+    if fps_in <= 0 or fps_out <= 0:
+        raise ValueError(f"frame rates must be positive, got {fps_in} and {fps_out}")
+    if x.ndim != 2:
+        raise ValueError(f"resample expects (T, D), got shape {tuple(x.shape)}")
+    T = x.shape[0]
+    if fps_in == fps_out or T == 0:
+        return x.clone()
+    src = x.double()
+    if angles:
+        src = _unwrap_degrees(src)
+    n_out = max(1, int(round(T * fps_out / fps_in)))
+    t = torch.arange(n_out, dtype=torch.float64) * (fps_in / fps_out)
+    t = t.clamp(max=T - 1)
+    lo = t.floor().long()
+    hi = (lo + 1).clamp(max=T - 1)
+    w = (t - lo).unsqueeze(1)
+    out = src[lo] * (1 - w) + src[hi] * w
+    if angles:
+        out = torch.remainder(out + 180.0, 360.0) - 180.0
+    return out.to(x.dtype)
+
+
+def _unwrap_degrees(x: torch.Tensor) -> torch.Tensor:
+    d = torch.diff(x, dim=0)
+    d = torch.remainder(d + 180.0, 360.0) - 180.0
+    return torch.cat([x[:1], x[:1] + torch.cumsum(d, dim=0)], dim=0)
