@@ -11,7 +11,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Real recorded data (never copied into the repo): ../shared/data beside the checkout, or $TORCHGESTURE_DATA.
 SHARED_DATA = Path(os.environ.get("TORCHGESTURE_DATA", ROOT.parent / "shared" / "data"))
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
+# one intra-op thread per pytest-xdist worker: small ops are far slower when threads oversubscribe 2 cores
+torch.set_num_threads(1)
 
 
 def _require(path: Path) -> Path:

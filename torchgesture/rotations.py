@@ -115,20 +115,24 @@ def matrix_to_euler(R: torch.Tensor, order: str = REGION_ORDER, degrees: bool = 
 def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     """Axis-angle vectors (radians, as in SMPL-X) to rotation matrices (Rodrigues).
 
+    ``R = I + a K + b K²`` with ``K`` the cross-product matrix of ``rotvec`` itself,
+    ``a = sin θ / θ`` and ``b = (1 - cos θ) / θ²``; near ``θ = 0`` their Taylor series keep the
+    result and its gradient exact (the identity's gradient is the rotation generators, not zero).
+
     >>> axis_angle_to_matrix(torch.zeros(2, 3)).shape
     torch.Size([2, 3, 3])
     """
-    theta = rotvec.norm(dim=-1, keepdim=True)
-    small = theta < 1e-8
-    axis = rotvec / torch.where(small, torch.ones_like(theta), theta)
-    x, y, z = axis.unbind(-1)
+    theta2 = (rotvec * rotvec).sum(-1, keepdim=True)
+    small = theta2 < 1e-8
+    # sqrt of a placeholder where small, so no inf gradient leaks through torch.where
+    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, 2 * (torch.sin(theta / 2) / theta) ** 2)
+    x, y, z = rotvec.unbind(-1)
     zero = torch.zeros_like(x)
     K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(rotvec.shape[:-1] + (3, 3))
-    s = torch.sin(theta)[..., None]
-    c = torch.cos(theta)[..., None]
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(K)
-    R = eye + s * K + (1 - c) * (K @ K)
-    return torch.where(small[..., None], eye, R)
+    return eye + a[..., None] * K + b[..., None] * (K @ K)
 
 
 def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:

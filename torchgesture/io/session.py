@@ -151,14 +151,24 @@ class Corpus:
 
     @functools.cached_property
     def corpus_tiers(self) -> dict[str, list[Span]]:
-        """Corpus-wide tiers from the ``*.csv`` files, keyed by file stem."""
-        from .annotations import read_csv
+        """Corpus-wide tiers from the ``*.csv`` files with annotation columns, keyed by file stem.
 
-        return {p.stem: read_csv(p) for p in sorted(self.root.glob("*.csv"))}
+        CSV files with other columns (e.g. a ``splits.csv`` of ``session,split``) are not tiers
+        and are left alone.
+        """
+        from .annotations import CSV_COLUMNS, read_csv
+
+        tiers = {}
+        for path in sorted(self.root.glob("*.csv")):
+            with open(path, encoding="utf-8", errors="replace") as f:
+                header = {c.strip() for c in f.readline().split(",")}
+            if set(CSV_COLUMNS) <= header:
+                tiers[path.stem] = read_csv(path)
+        return tiers
 
     def _read(self, name: str) -> Session:
         from . import read_motion
-        from .annotations import read_session_tiers
+        from .annotations import check_spans, read_session_tiers
 
         session = read_motion(self._files[name], profile=self.profile)
         session.name = name
@@ -166,5 +176,7 @@ class Corpus:
         tiers = read_session_tiers(self.root, name)
         for tier, spans in self.corpus_tiers.items():
             tiers.setdefault(tier, [s for s in spans if s.session == name])
+        for tier, spans in tiers.items():
+            check_spans(spans, session.duration, f"{self.root / name} (tier {tier!r})", tolerance=0.5 / session.fps)
         session.tiers = tiers
         return session
