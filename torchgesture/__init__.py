@@ -11,10 +11,15 @@ __version__ = "0.1.0"
 from .errors import FormatError, TorchGestureError
 from .features import ZNorm, resample
 from .io import Corpus, Session, Span, read_motion
+from .io.bvh import ForwardKinematics
+from .prefilter import OneClassPrefilter, Prefilter
+from .reduce import Reduction, TemporalReducer
+from .segment import MultiScaleSegmenter, Segmentation
 
 __all__ = [
     "__version__",
     "FormatError", "TorchGestureError",
     "ZNorm", "resample",
-    "Corpus", "Session", "Span", "read_motion",
+    "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
+    "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter",
 ]

@@ -5,5 +5,17 @@ Each has a thin ``nn.Module`` twin in the module that defines it.
 from __future__ import annotations
 
 from .features import resample
+from .io.bvh import forward_kinematics
+from .io.skeletons import region_features
+from .io.smplx import smplx_region_features
+from .prefilter import prefilter_mask, segment_std
+from .reduce import collapse_runs, lbg_vq, original_span, reduce_span, temporal_reduction
+from .segment import multiscale_segments
 
-__all__ = ["resample"]
+__all__ = [
+    "resample",
+    "forward_kinematics", "region_features", "smplx_region_features",
+    "lbg_vq", "collapse_runs", "temporal_reduction", "reduce_span", "original_span",
+    "multiscale_segments",
+    "segment_std", "prefilter_mask",
+]
