@@ -22,10 +22,10 @@ demo: $(STAMP)
 # pytest's exit code 5 ("no tests collected") is a failure here: a suite that runs nothing is broken.
 test: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) -q
-	$(VENV)/bin/mkdocs build --strict --quiet --site-dir build/site
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir build/site
 
 docs: $(STAMP)
-	$(VENV)/bin/mkdocs build --strict --site-dir build/site
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir build/site
 
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]'

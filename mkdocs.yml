@@ -1,0 +1,39 @@
+site_name: torchgesture
+site_description: Retrieve prototypical gestures from motion capture with a few examples, relate them to discourse functions, synthesize them from speech.
+repo_name: torchgesture
+docs_dir: docs
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            heading_level: 2
+            merge_init_into_class: true
+nav:
+  - Home: index.md
+  - Installation: install.md
+  - Data formats:
+      - Motion: data-formats-motion.md
+      - Annotations and audio: data-formats-annotations.md
+  - Architecture: architecture.md
+  - Retrieval stages: stages.md
+  - API reference: api.md
