@@ -574,7 +574,7 @@ def _media_list(media) -> list[Path]:
     return [Path(m) for m in media]
 
 
-def write_eaf(path: str | os.PathLike, tiers: Tiers, media=None) -> None:
+def write_eaf(path: str | os.PathLike, tiers: Tiers, media=None, date: str | None = None) -> None:
     """Write tiers as an ELAN ``.eaf`` file with pympi-ling (one time-aligned tier per tier).
 
     Times are rounded to whole milliseconds (ELAN's unit). Scores are not kept. Each media file
@@ -586,6 +586,7 @@ def write_eaf(path: str | os.PathLike, tiers: Tiers, media=None) -> None:
         tiers: ``{tier name: spans}`` of one session; spans in a tier must not overlap.
         media: a video/audio file (or a list of them) to link, e.g. the session's ``.mp4`` and
             ``.wav``; the first one is ELAN's master media.
+        date: the document's ISO 8601 ``DATE`` (default: now); fix it for reproducible files.
 
     Raises:
         ValueError: overlapping spans, spans of several sessions, or a span shorter than 1 ms.
@@ -597,6 +598,8 @@ def write_eaf(path: str | os.PathLike, tiers: Tiers, media=None) -> None:
     _one_session(items, path)
     _no_overlaps(items, path, "an ELAN tier")
     eaf = pympi.Elan.Eaf(author="torchgesture")
+    if date is not None:
+        eaf.adocument["DATE"] = date
     eaf.remove_tier("default")
     eaf.header = {"MEDIA_FILE": "", "TIME_UNITS": "milliseconds"}
     for medium in _media_list(media):
