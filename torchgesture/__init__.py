@@ -8,6 +8,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from .dbn import ConstrainedDBN, SlerpSmooth
 from .errors import FormatError, TorchGestureError
 from .features import ZNorm, resample
 from .io import Corpus, Session, Span, read_motion
@@ -15,6 +16,7 @@ from .io.bvh import ForwardKinematics
 from .prefilter import OneClassPrefilter, Prefilter
 from .reduce import Reduction, TemporalReducer
 from .segment import MultiScaleSegmenter, Segmentation
+from .speech import Prosody, ProsodyFeatures
 
 __all__ = [
     "__version__",
@@ -22,4 +24,5 @@ __all__ = [
     "ZNorm", "resample",
     "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
     "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter",
+    "ConstrainedDBN", "SlerpSmooth", "Prosody", "ProsodyFeatures",
 ]

@@ -4,6 +4,7 @@ Each has a thin ``nn.Module`` twin in the module that defines it.
 """
 from __future__ import annotations
 
+from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
 from .features import resample
 from .io.bvh import forward_kinematics
 from .io.skeletons import region_features
@@ -11,6 +12,7 @@ from .io.smplx import smplx_region_features
 from .prefilter import prefilter_mask, segment_std
 from .reduce import collapse_runs, lbg_vq, original_span, reduce_span, temporal_reduction
 from .segment import multiscale_segments
+from .speech import prosody_features, prosody_from_file
 
 __all__ = [
     "resample",
@@ -18,4 +20,6 @@ __all__ = [
     "lbg_vq", "collapse_runs", "temporal_reduction", "reduce_span", "original_span",
     "multiscale_segments",
     "segment_std", "prefilter_mask",
+    "prosody_features", "prosody_from_file",
+    "forward_backward", "viterbi", "gaussian_log_prob", "slerp_smooth",
 ]

@@ -1,0 +1,490 @@
+"""The constrained DBN: hmmlearn as the oracle for one constraint, brute force for the recursions,
+EM behaviour, shards, synthesis, structure, persistence and errors."""
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchgesture.dbn import (
+    ConstrainedDBN,
+    SlerpSmooth,
+    forward_backward,
+    gaussian_log_prob,
+    slerp_smooth,
+    viterbi,
+)
+from torchgesture.dbn.inference import (
+    _closest_euler,
+    quadratic_features,
+    quadratic_weights,
+)
+from torchgesture.errors import FormatError
+from torchgesture.features import ZNorm
+from torchgesture.rotations import euler_to_matrix
+
+DS, DM = 6, 3
+PARAMS = ("prior_", "transition_", "speech_mean_", "speech_cov_", "motion_mean_", "motion_cov_")
+
+
+def random_model(S: int, G: int, rng: np.random.Generator, covariance: str = "full", **kw) -> ConstrainedDBN:
+    m = ConstrainedDBN(n_states=S, n_constraints=G, covariance=covariance, reg_covar=0.0, **kw)
+    m.prior_ = torch.from_numpy(rng.dirichlet(np.ones(S), size=G))
+    m.transition_ = torch.from_numpy(rng.dirichlet(np.ones(S), size=(G, S)))
+    m.speech_mean_ = torch.from_numpy(rng.standard_normal((S, DS)))
+    m.motion_mean_ = torch.from_numpy(rng.standard_normal((S, DM)))
+
+    def spd(d):
+        a = rng.standard_normal((S, d, d))
+        c = a @ a.transpose(0, 2, 1) / d + np.eye(d)
+        return torch.from_numpy(c if covariance == "full" else np.eye(d) * np.diagonal(c, axis1=1, axis2=2)[:, None])
+
+    m.speech_cov_, m.motion_cov_ = spd(DS), spd(DM)
+    m.mean_posture_ = torch.zeros(DM, dtype=torch.float64)
+    return m
+
+
+def random_data(lengths, G: int, rng: np.random.Generator):
+    speech, motion, constraint = [], [], []
+    for n in lengths:
+        x = rng.standard_normal((n, DS + DM))
+        x[:, 0] += 3 * np.sin(np.arange(n) / 5)
+        speech.append(torch.from_numpy(x[:, :DS]))
+        motion.append(torch.from_numpy(x[:, DS:]))
+        constraint.append(torch.from_numpy(rng.integers(G, size=n)))
+    return speech, motion, constraint
+
+
+def to_hmmlearn(m: ConstrainedDBN, covariance: str):
+    hmm = pytest.importorskip("hmmlearn.hmm")  # the oracle is a benchmark extra
+    h = hmm.GaussianHMM(m.n_states, covariance_type=covariance, init_params="", params="stmc", n_iter=1,
+                        implementation="scaling", covars_prior=0.0, covars_weight=1.0 if covariance == "diag" else 0.0,
+                        min_covar=0.0)
+    h.startprob_ = m.prior_[0].numpy()
+    h.transmat_ = m.transition_[0].numpy()
+    h.means_ = np.concatenate([m.speech_mean_.numpy(), m.motion_mean_.numpy()], 1)
+    S, D = h.means_.shape
+    cov = np.zeros((S, D, D))
+    cov[:, :DS, :DS], cov[:, DS:, DS:] = m.speech_cov_.numpy(), m.motion_cov_.numpy()
+    h.covars_ = cov if covariance == "full" else np.diagonal(cov, axis1=1, axis2=2).copy()
+    return h
+
+
+def assert_params_close(a: ConstrainedDBN, b: ConstrainedDBN, rtol=1e-10, atol=1e-12):
+    for name in PARAMS:
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=rtol, atol=atol, msg=name)
+
+
+# ------------------------------------------------------------------------- hmmlearn as oracle
+@pytest.mark.parametrize("covariance", ["full", "diag"])
+def test_matches_hmmlearn_score_and_one_em_step(covariance):
+    rng = np.random.default_rng(0)
+    model = random_model(4, 1, rng, covariance)
+    lengths = [30, 17, 45, 1, 22]
+    speech, motion, _ = random_data(lengths, 1, rng)
+    constraint = [torch.zeros(n, dtype=torch.long) for n in lengths]
+    X = np.concatenate([torch.cat([s, m], 1).numpy() for s, m in zip(speech, motion)])
+    h = to_hmmlearn(model, covariance)
+
+    ours = model.log_likelihood(speech, motion, constraint)
+    theirs = h.score(X, lengths)
+    assert abs(ours - theirs) <= 1e-8 * abs(theirs)
+
+    assert math.isclose(model.summarize(speech, motion, constraint), theirs, rel_tol=1e-8)
+    model.from_summaries()
+    h.fit(X, lengths)  # one iteration from the same parameters
+    np.testing.assert_allclose(model.prior_[0].numpy(), h.startprob_, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(model.transition_[0].numpy(), h.transmat_, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(torch.cat([model.speech_mean_, model.motion_mean_], 1).numpy(), h.means_, rtol=1e-8, atol=1e-12)
+    # hmmlearn estimates the speech-motion cross block too; ours is zero by construction
+    np.testing.assert_allclose(model.speech_cov_.numpy(), h.covars_[:, :DS, :DS], rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(model.motion_cov_.numpy(), h.covars_[:, DS:, DS:], rtol=1e-8, atol=1e-12)
+
+
+# ------------------------------------------------------------------ brute force recursions
+def brute_force(log_b, g, prior, A):
+    """Enumerate every path of one short sequence."""
+    T, S = log_b.shape
+    paths, weights = [], []
+    for path in itertools.product(range(S), repeat=T):
+        lp = math.log(prior[g[0], path[0]]) + log_b[0, path[0]]
+        for t in range(1, T):
+            lp += math.log(A[g[t], path[t - 1], path[t]]) + log_b[t, path[t]]
+        paths.append(path)
+        weights.append(lp)
+    w = torch.tensor(weights, dtype=torch.float64)
+    ll = torch.logsumexp(w, 0)
+    post = torch.exp(w - ll)
+    gamma = torch.zeros(T, S, dtype=torch.float64)
+    xi = torch.zeros(prior.shape[0], S, S, dtype=torch.float64)
+    for path, p in zip(paths, post):
+        for t in range(T):
+            gamma[t, path[t]] += p
+            if t:
+                xi[g[t], path[t - 1], path[t]] += p
+    best = paths[int(w.argmax())]
+    return ll, gamma, xi, best, float(w.max())
+
+
+@pytest.fixture(scope="module")
+def tiny_batch():
+    g = torch.Generator().manual_seed(3)
+    B, T, S, G = 3, 5, 3, 2
+    log_b = 3 * torch.randn(B, T, S, generator=g, dtype=torch.float64)
+    cons = torch.randint(0, G, (B, T), generator=g)
+    lengths = torch.tensor([5, 3, 1])
+    prior = torch.rand(G, S, generator=g, dtype=torch.float64)
+    prior /= prior.sum(-1, keepdim=True)
+    A = torch.rand(G, S, S, generator=g, dtype=torch.float64)
+    A /= A.sum(-1, keepdim=True)
+    return log_b, cons, lengths, prior, A
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_forward_backward_matches_enumeration(tiny_batch, backend):
+    log_b, cons, lengths, prior, A = tiny_batch
+    fb = forward_backward(log_b, cons, lengths, prior, A, backend=backend)
+    xi_total = torch.zeros_like(fb.xi)
+    for b, n in enumerate(lengths.tolist()):
+        ll, gamma, xi, _, _ = brute_force(log_b[b, :n], cons[b, :n], prior, A)
+        torch.testing.assert_close(fb.log_likelihood[b], ll, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(fb.gamma[b, :n], gamma, rtol=1e-10, atol=1e-12)
+        assert (fb.gamma[b, n:] == 0).all()
+        xi_total += xi
+    torch.testing.assert_close(fb.xi, xi_total, rtol=1e-10, atol=1e-12)
+    only_ll = forward_backward(log_b, cons, lengths, prior, A, backward=False, backend=backend)
+    torch.testing.assert_close(only_ll.log_likelihood, fb.log_likelihood)
+    assert only_ll.gamma is None and only_ll.xi is None
+
+
+def test_viterbi_matches_enumeration(tiny_batch):
+    log_b, cons, lengths, prior, A = tiny_batch
+    paths, log_prob = viterbi(log_b, cons, lengths, prior, A)
+    for b, n in enumerate(lengths.tolist()):
+        _, _, _, best, best_lp = brute_force(log_b[b, :n], cons[b, :n], prior, A)
+        assert paths[b, :n].tolist() == list(best)
+        assert (paths[b, n:] == 0).all()
+        assert math.isclose(float(log_prob[b]), best_lp, rel_tol=1e-12)
+
+
+def test_backends_agree_on_a_larger_batch():
+    g = torch.Generator().manual_seed(1)
+    B, T, S, G = 6, 120, 16, 4
+    log_b = 20 * torch.randn(B, T, S, generator=g, dtype=torch.float64)
+    cons = torch.randint(0, G, (B, T), generator=g)
+    lengths = torch.tensor([120, 119, 64, 30, 2, 1])
+    prior = torch.softmax(torch.randn(G, S, generator=g, dtype=torch.float64), -1)
+    A = torch.softmax(3 * torch.randn(G, S, S, generator=g, dtype=torch.float64), -1)
+    a = forward_backward(log_b, cons, lengths, prior, A, backend="numba")
+    b = forward_backward(log_b, cons, lengths, prior, A, backend="torch")
+    torch.testing.assert_close(a.log_likelihood, b.log_likelihood, rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(a.gamma, b.gamma, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(a.xi, b.xi, rtol=1e-9, atol=1e-9)
+    # batch consistency: each sequence alone gives the same answer
+    for i in (0, 3, 5):
+        n = int(lengths[i])
+        one = forward_backward(log_b[i:i + 1, :n], cons[i:i + 1, :n], lengths[i:i + 1], prior, A)
+        torch.testing.assert_close(one.gamma[0], a.gamma[i, :n], rtol=1e-10, atol=1e-12)
+
+
+def test_forward_backward_survives_huge_emission_gaps():
+    # the best state is unreachable (transition 0): the reachable ones are 5000 nats worse
+    log_b = torch.tensor([[[0.0, -5000.0], [0.0, -5000.0]]], dtype=torch.float64)
+    prior = torch.tensor([[0.0, 1.0]], dtype=torch.float64)
+    A = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]], dtype=torch.float64)
+    for backend in ("numba", "torch"):
+        fb = forward_backward(log_b, torch.zeros(1, 2, dtype=torch.long), torch.tensor([2]), prior, A, backend=backend)
+        assert torch.isfinite(fb.log_likelihood).all() and torch.isfinite(fb.gamma).all()
+        torch.testing.assert_close(fb.gamma[0, :, 1], torch.ones(2, dtype=torch.float64))
+
+
+def test_forward_backward_errors(tiny_batch):
+    log_b, cons, lengths, prior, A = tiny_batch
+    with pytest.raises(ValueError, match="backend"):
+        forward_backward(log_b, cons, lengths, prior, A, backend="cuda")
+
+
+def test_gaussian_log_prob_matches_torch_distributions():
+    g = torch.Generator().manual_seed(0)
+    S, D = 5, 4
+    a = torch.randn(S, D, D, generator=g, dtype=torch.float64)
+    cov = a @ a.transpose(1, 2) + 0.1 * torch.eye(D, dtype=torch.float64)
+    mean = 10 * torch.randn(S, D, generator=g, dtype=torch.float64)
+    x = mean[0] + torch.randn(50, D, generator=g, dtype=torch.float64)
+    ref = torch.distributions.MultivariateNormal(mean, covariance_matrix=cov).log_prob(x[:, None, :])
+    ours = gaussian_log_prob(x, mean, torch.linalg.cholesky(cov))
+    torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-8)
+    # the reference point is only a shift
+    f = quadratic_features(x, torch.zeros(D, dtype=torch.float64)) @ quadratic_weights(mean, torch.linalg.cholesky(cov), torch.zeros(D, dtype=torch.float64))
+    torch.testing.assert_close(f, ref, rtol=1e-10, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------------- planted data
+def planted(n_seq: int, seed: int, T: int = 120):
+    """Speech alternates between two phases (F0 up/down); under the constraint 'nod' (1) the head
+    pitch follows the phase (+-10 degrees), under 'none' (0) it stays near 0."""
+    rng = np.random.default_rng(seed)
+    speech, motion, constraint = [], [], []
+    for i in range(n_seq):
+        phase = np.zeros(T, dtype=int)
+        t, p = 0, 0
+        while t < T:
+            n = int(rng.integers(5, 10))
+            phase[t:t + n] = p
+            t, p = t + n, 1 - p
+        nod = i % 2
+        s = rng.standard_normal((T, DS)) * 0.3
+        s[:, 0] += np.where(phase == 1, 1.0, -1.0)
+        m = rng.standard_normal((T, DM)) * 1.0
+        if nod:
+            m[:, 1] += np.where(phase == 1, 10.0, -10.0)
+        speech.append(torch.from_numpy(s).float())
+        motion.append(torch.from_numpy(m).float())
+        constraint.append(torch.full((T,), nod, dtype=torch.long))
+    return speech, motion, constraint
+
+
+@pytest.fixture(scope="module")
+def planted_model():
+    s, m, c = planted(16, seed=0)
+    model = ConstrainedDBN(n_states=6, n_constraints=2, seed=0, max_iter=30, fps=30.0, region="head",
+                           constraint_labels=["none", "nod"])
+    return model.fit(s, m, c), (s, m, c)
+
+
+def test_synthesis_recovers_the_planted_relation(planted_model):
+    model, _ = planted_model
+    speech, _, _ = planted(2, seed=1)
+    for method in ("mmse", "viterbi"):
+        nod = model.synthesize(speech[0], "nod", method=method, smoothing=0)
+        none = model.synthesize(speech[0], "none", method=method, smoothing=0)
+        assert nod.shape == (speech[0].shape[0], DM) and nod.dtype == torch.float32
+        corr = np.corrcoef(nod[:, 1].numpy(), speech[0][:, 0].numpy())[0, 1]
+        assert corr > 0.8, (method, corr)
+        assert nod[:, 1].std() > 6 and none[:, 1].std() < 2, method
+
+
+def test_em_increases_the_log_likelihood(planted_model):
+    model, (s, m, c) = planted_model
+    h = np.array(model.history_)
+    assert len(h) == model.n_iter_ and np.isfinite(h).all()
+    assert (np.diff(h) >= -1e-9 * np.abs(h[1:])).all()
+    # the fitted parameters are better than those of the last recorded E-step
+    assert model.log_likelihood(s, m, c) >= h[-1] - 1e-9 * abs(h[-1])
+
+
+def test_tol_stops_early():
+    s, m, c = planted(6, seed=2, T=60)
+    model = ConstrainedDBN(n_states=4, n_constraints=2, max_iter=200, tol=1e-3).fit(s, m, c)
+    assert model.converged_ and model.n_iter_ < 200
+
+
+def test_shards_add_up(planted_model):
+    fitted, (s, m, c) = planted_model
+    whole, sharded = copy.deepcopy(fitted), copy.deepcopy(fitted)
+    ll = whole.summarize(s, m, c)
+    ll_a = sharded.summarize(s[:5], m[:5], c[:5])
+    ll_b = sharded.summarize(s[5:], m[5:], c[5:])
+    assert math.isclose(ll, ll_a + ll_b, rel_tol=1e-12)
+    for k in whole.summaries_:
+        torch.testing.assert_close(whole.summaries_[k], sharded.summaries_[k], rtol=1e-10, atol=1e-9)
+    whole.from_summaries()
+    sharded.from_summaries()
+    assert whole.summaries_ is None
+    assert_params_close(whole, sharded)
+
+
+def test_degenerate_data_stays_finite():
+    g = torch.Generator().manual_seed(0)
+    speech, motion, constraint = [], [], []
+    for n in (1, 2, 3, 1, 5, 2):
+        s = torch.randn(n, DS, generator=g)
+        s[:, 2] = 4.0  # a constant channel
+        speech.append(s)
+        motion.append(torch.full((n, DM), 7.0))  # motion never moves
+        constraint.append(torch.randint(0, 3, (n,), generator=g))
+    model = ConstrainedDBN(n_states=16, n_constraints=3, max_iter=50, tol=-math.inf).fit(speech, motion, constraint)
+    assert model.n_iter_ == 50 and np.isfinite(model.history_).all()
+    for name in PARAMS + ("mean_posture_",):
+        assert torch.isfinite(getattr(model, name)).all(), name
+    torch.testing.assert_close(model.prior_.sum(-1), torch.ones(3, dtype=torch.float64))
+    torch.testing.assert_close(model.transition_.sum(-1), torch.ones(3, 16, dtype=torch.float64))
+    out = model.synthesize(speech, constraint, smoothing=0)
+    assert all(torch.isfinite(o).all() for o in out)
+    torch.testing.assert_close(out[0], torch.full((1, DM), 7.0), atol=1e-4, rtol=0)
+
+
+def test_empty_states_are_reseeded():
+    s, m, c = planted(4, seed=3, T=40)
+    model = ConstrainedDBN(n_states=5, n_constraints=2, max_iter=0).fit(s, m, c)
+    model.speech_mean_[4] = 1e3  # a state no frame will ever visit
+    model.summarize(s, m, c)
+    assert model.summaries_["occupancy"][:, 4].sum() < 1
+    model.from_summaries()
+    assert model.speech_mean_[4].abs().max() < 100
+    assert (model.transition_[:, :, 4] > 0).all() and (model.prior_[:, 4] > 0).all()
+    torch.testing.assert_close(model.transition_.sum(-1), torch.ones(2, 5, dtype=torch.float64))
+
+
+def test_structural_zeros_stay_zero():
+    s, m, c = planted(8, seed=4, T=60)
+    c = [torch.where(torch.arange(60) < 30, x, 2 - x) for x in c]  # all three values, switching mid-sequence
+    model = ConstrainedDBN(n_states=6, n_constraints=3, max_iter=10, exclusive_states={"nod": 2},
+                           constraint_labels=["none", "nod", "shake"]).fit(s, m, c)
+    own = torch.tensor([False] * 4 + [True] * 2)
+    others = torch.tensor([0, 2])
+    assert (model.prior_[others][:, own] == 0).all()
+    assert (model.transition_[others][:, :, own] == 0).all()
+    assert (model.transition_[1][:, own] > 0).all()  # 'nod' reaches its own states
+    torch.testing.assert_close(model.transition_.sum(-1), torch.ones(3, 6, dtype=torch.float64))
+    with pytest.raises(ValueError, match="states"):
+        ConstrainedDBN(n_states=4, n_constraints=2, exclusive_states={0: 3, 1: 2})
+
+
+# ------------------------------------------------------------------------------------ synthesis
+def test_synthesize_speaking_mask_and_outputs(planted_model):
+    model, (s, _, c) = planted_model
+    speaking = torch.ones(s[0].shape[0], dtype=torch.bool)
+    speaking[:20] = False
+    speaking[60:70] = False
+    out = model.synthesize(s[0], c[0], speaking=speaking, smoothing=0)
+    torch.testing.assert_close(out[~speaking], model.mean_posture_.float().expand(30, DM))
+    # the MMSE estimate is a convex combination of the motion means
+    lo, hi = model.motion_mean_.min(0).values.float(), model.motion_mean_.max(0).values.float()
+    assert ((out >= lo - 1e-4) & (out <= hi + 1e-4)).all()
+    vit = model.synthesize(s[0], c[0], speaking=speaking, method="viterbi", smoothing=0)
+    rows = vit[speaking]
+    assert (torch.cdist(rows.double(), model.motion_mean_).min(1).values < 1e-4).all()
+    many = model.synthesize(s[:3], 1, smoothing=0)
+    assert isinstance(many, list) and len(many) == 3
+    torch.testing.assert_close(many[0], model.synthesize(s[0], 1, smoothing=0))
+
+
+def test_synthesize_smooths_and_denormalises(planted_model):
+    model, (s, _, _) = planted_model
+    raw = model.synthesize(s[1], 1, smoothing=0)
+    smooth = model.synthesize(s[1], 1)  # 0.1 s at the model's 30 fps
+    assert torch.diff(smooth, dim=0).abs().sum() < 0.7 * torch.diff(raw, dim=0).abs().sum()
+    assert (smooth - raw).abs().mean() < raw.std()
+    normed = copy.deepcopy(model)
+    normed.motion_norm = ZNorm().fit([torch.tensor([[0.0, 10.0, -5.0], [2.0, 30.0, -5.0]])])
+    torch.testing.assert_close(normed.synthesize(s[1], 1, smoothing=0), normed.motion_norm.inverse_transform(raw))
+    bare = copy.deepcopy(model)
+    bare.fps = None
+    torch.testing.assert_close(bare.synthesize(s[1], 1), raw)  # no frame rate: not smoothed
+    with pytest.raises(ValueError, match="frame rate"):
+        bare.synthesize(s[1], 1, smoothing=0.1)
+
+
+# ------------------------------------------------------------------------------------ slerp
+def test_slerp_smooth_properties():
+    T = 40
+    const = torch.tensor([[10.0, -20.0, 5.0, 0.0, 30.0, 0.0]]).expand(T, 6)
+    torch.testing.assert_close(slerp_smooth(const, fps=30), const, atol=1e-4, rtol=0)
+    # a step is smoothed symmetrically (zero phase) and stays between the two levels
+    step = torch.zeros(T, 3)
+    step[T // 2:, 1] = 10.0
+    y = slerp_smooth(step, fps=30, time_constant=0.1)
+    assert (y[:, 1] >= -1e-4).all() and (y[:, 1] <= 10 + 1e-4).all()
+    assert 0 < float(y[T // 2 - 1, 1]) < 5 < float(y[T // 2, 1]) < 10
+    # yaw crossing +-180 is smoothed through 180, not through 0
+    wrap = torch.zeros(T, 3)
+    wrap[:, 0] = torch.where(torch.arange(T) < T // 2, 179.0, -179.0)
+    yw = slerp_smooth(wrap, fps=30)
+    assert (yw[:, 0].abs() > 178).all()
+    assert torch.equal(slerp_smooth(step, fps=30, time_constant=0), step)
+    assert SlerpSmooth(fps=30)(step).shape == step.shape
+    with pytest.raises(ValueError, match="3J"):
+        slerp_smooth(torch.zeros(5, 4), fps=30)
+
+
+def test_slerp_smooth_gradcheck():
+    x = (torch.randn(6, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 20).requires_grad_()
+    assert torch.autograd.gradcheck(lambda a: slerp_smooth(a, fps=30, time_constant=0.05), (x,))
+
+
+def test_closest_euler_is_the_same_rotation():
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(100, 3, generator=g, dtype=torch.float64) * torch.tensor([340.0, 170.0, 340.0]) - torch.tensor([170.0, 85.0, 170.0])
+    alt = torch.stack([a[:, 0] + 180, 180 - a[:, 1], a[:, 2] + 180], 1)
+    torch.testing.assert_close(euler_to_matrix(alt, "YXZ"), euler_to_matrix(a, "YXZ"))
+    ref = alt + torch.randn(100, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(_closest_euler(a, ref), alt)
+
+
+# ------------------------------------------------------------------------------- persistence
+def test_save_load_round_trip(planted_model, tmp_path):
+    model, (s, m, c) = planted_model
+    model = copy.deepcopy(model)
+    model.motion_norm = ZNorm().fit([torch.randn(20, DM)])
+    path = tmp_path / "head.pt"
+    model.save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["head.pt"]
+    back = ConstrainedDBN.load(path)
+    assert_params_close(model, back, rtol=0, atol=0)
+    assert (back.region, back.constraint_labels, back.fps, back.n_states) == ("head", ["none", "nod"], 30.0, 6)
+    torch.testing.assert_close(back.motion_norm.mean_, model.motion_norm.mean_)
+    assert (back.history_, back.n_iter_, back.converged_) == (model.history_, model.n_iter_, model.converged_)
+    torch.testing.assert_close(back.synthesize(s[0], "nod"), model.synthesize(s[0], "nod"))
+    assert back.log_likelihood(s, m, c) == model.log_likelihood(s, m, c)
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(FormatError, match="no such file"):
+        ConstrainedDBN.load(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"junk")
+    with pytest.raises(FormatError, match="junk.pt"):
+        ConstrainedDBN.load(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something else"}, other)
+    with pytest.raises(FormatError, match="not a torchgesture.ConstrainedDBN"):
+        ConstrainedDBN.load(other)
+
+
+# ------------------------------------------------------------------------------------ errors
+def test_input_errors(planted_model):
+    model, (s, m, c) = planted_model
+    with pytest.raises(ValueError, match=r"out of range \[0, 2\).*none, nod"):
+        model.log_likelihood(s[0], m[0], torch.full_like(c[0], 5))
+    with pytest.raises(ValueError, match="unknown constraint 'shake'; known: none, nod"):
+        model.synthesize(s[0], "shake")
+    with pytest.raises(ValueError, match="features, expected 6"):
+        model.synthesize(s[0][:, :5], 0)
+    with pytest.raises(ValueError, match="motion sequence 0 has 2 features, expected 3"):
+        model.log_likelihood(s[0], m[0][:, :2], c[0])
+    with pytest.raises(ValueError, match="to match its speech"):
+        model.log_likelihood(s[0], m[0][:-1], c[0])
+    with pytest.raises(ValueError, match="to match its speech"):
+        model.synthesize(s[0], c[0][:-1])
+    with pytest.raises(ValueError, match="integers"):
+        model.synthesize(s[0], c[0].float())
+    with pytest.raises(ValueError, match="NaN"):
+        model.synthesize(torch.full_like(s[0], float("nan")), 0)
+    with pytest.raises(ValueError, match="2 speech sequences but 1 motion"):
+        ConstrainedDBN(2, 2).fit(s[:2], m[:1], c[:2])
+    with pytest.raises(ValueError, match="method"):
+        model.synthesize(s[0], 0, method="sample")
+    with pytest.raises(ValueError, match="speaking mask"):
+        model.synthesize(s[0], 0, speaking=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(RuntimeError, match="not fitted"):
+        ConstrainedDBN(2, 2).synthesize(s[0], 0)
+    with pytest.raises(ValueError, match="covariance"):
+        ConstrainedDBN(covariance="tied")
+    with pytest.raises(ValueError, match="labels"):
+        ConstrainedDBN(n_constraints=3, constraint_labels=["a", "b"])
+
+
+def test_fit_accepts_single_tensors_and_labels():
+    s, m, _ = planted(1, seed=5, T=50)
+    model = ConstrainedDBN(3, 2, max_iter=3, constraint_labels=["none", "nod"], verbose=True).fit(s[0], m[0], "nod")
+    assert model.n_iter_ == 3 and model.prior_.shape == (2, 3)
+    assert math.isfinite(model.log_likelihood(s[0], m[0], 1))
+    model.fit(s[0][:, :4], m[0][:, :2], 0)  # a fresh fit takes the new dimensions
+    assert model.speech_mean_.shape == (3, 4) and model.motion_cov_.shape == (3, 2, 2)
+    with pytest.raises(ValueError, match="features, expected 4"):
+        model.fit(s[0], m[0][:, :2], 0, warm_start=True)

@@ -1,0 +1,152 @@
+"""Train the gesture-constrained DBN of one region on a corpus and the gestures retrieved in it.
+
+Every session of CORPUS with the region and a speech recording (NAME.wav beside the motion)
+contributes its speaking frames (the words of NAME.TextGrid when the corpus has them, else voice
+activity). The constraint of each frame is the label of the retrieved gesture covering it (the
+highest-scoring one where detections overlap) or "none". Motion is z-normalised over the corpus
+and the normalisation is stored in the model, so `torchgesture synthesize` writes degrees.
+See docs/dbn.md.
+
+example:
+  torchgesture train-dbn data/corpus --detections nod.csv shake.csv --region head --out head.pt
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+NAME = "train-dbn"
+HELP = "train the gesture-constrained DBN (speech -> head or hands) on retrieved gestures"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
+    return value
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("corpus", help="corpus directory (motion + NAME.wav speech, optional NAME.TextGrid words)")
+    parser.add_argument("--detections", nargs="+", required=True, metavar="CSV",
+                        help="retrieved gestures, CSV session,start,end,label[,score] in seconds; labels become "
+                             "the constraint values (plus 'none')")
+    parser.add_argument("--region", choices=("head", "hands"), required=True, help="body region to drive")
+    parser.add_argument("--out", required=True, help="model file to write (.pt)")
+    parser.add_argument("--states", type=_positive_int, default=16, help="hidden states (default 16, as the paper)")
+    parser.add_argument("--covariance", choices=("full", "diag"), default="full", help="emission covariances (default full)")
+    parser.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default 100)")
+    parser.add_argument("--tol", type=float, default=1e-4,
+                        help="stop when the log-likelihood per frame improves by less (default 1e-4)")
+    parser.add_argument("--reg-covar", type=_non_negative, default=1e-6, help="covariance ridge (default 1e-6)")
+    parser.add_argument("--seed", type=int, default=0, help="k-means initialisation seed (default 0)")
+    parser.add_argument("--fps", type=float, default=None,
+                        help="frame rate of the model (default: the first session's; others are resampled)")
+    parser.add_argument("--no-znorm", action="store_true", help="train on raw degrees instead of z-scores")
+    parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _constraints(spans, labels: list[str], n_frames: int, fps: float):
+    """Per-frame constraint index: each span paints its frames, in increasing score order, so the
+    highest-scoring gesture wins where detections overlap (spans without a score lose)."""
+    import torch
+
+    g = torch.zeros(n_frames, dtype=torch.long)
+    for s in sorted(spans, key=lambda s: -math.inf if s.score is None else s.score):
+        a = min(max(round(s.start * fps), 0), n_frames)
+        b = min(max(round(s.end * fps), 0), n_frames)
+        g[a:b] = labels.index(s.label)
+    return g
+
+
+def _runs(mask):
+    import torch
+
+    edges = torch.diff(torch.cat([torch.zeros(1, dtype=torch.int8), mask.to(torch.int8), torch.zeros(1, dtype=torch.int8)]))
+    return list(zip(torch.nonzero(edges == 1).flatten().tolist(), torch.nonzero(edges == -1).flatten().tolist()))
+
+
+def run(args) -> int:
+    from collections import Counter
+
+    import torch
+    from tqdm.auto import tqdm
+
+    from ..dbn import ConstrainedDBN
+    from ..errors import TorchGestureError
+    from ..features import ZNorm, resample
+    from ..io import Corpus
+    from ..io.annotations import read_csv
+    from ..speech import prosody_from_file
+
+    corpus = Corpus(args.corpus, profile=args.profile)
+    detections = [s for path in args.detections for s in read_csv(path)]
+    labels = ["none"] + sorted({s.label for s in detections} - {"none"})
+    by_session: dict[str, list] = {}
+    for s in detections:
+        by_session.setdefault(s.session, []).append(s)
+    unknown = sorted(set(by_session) - set(corpus.names))
+    if unknown:
+        print(f"warning: detections name sessions not in the corpus (ignored): {', '.join(unknown[:5])}"
+              f"{', ...' if len(unknown) > 5 else ''}")
+
+    fps = args.fps
+    speech, motion, constraint, skipped = [], [], [], []
+    for name in tqdm(corpus.names, desc="features", unit="session", disable=args.quiet):
+        session = corpus[name]
+        if args.region not in session.regions or session.audio_path is None:
+            skipped.append(name)
+            continue
+        x = session.region(args.region)
+        fps = fps or session.fps
+        if session.fps != fps:
+            x = resample(x, session.fps, fps, angles=True)
+        word_tiers = [k for k in session.tiers if "word" in k.lower()]
+        words = session.tiers[word_tiers[0]] if word_tiers else None
+        prosody = prosody_from_file(session.audio_path, fps, n_frames=x.shape[0], words=words)
+        g = _constraints(by_session.get(name, []), labels, x.shape[0], fps)
+        for a, b in _runs(prosody.speaking):
+            speech.append(prosody.features[a:b])
+            motion.append(x[a:b])
+            constraint.append(g[a:b])
+    if not speech:
+        raise TorchGestureError(f"{args.corpus}: no speaking frames to train on: no session has both the "
+                                f"{args.region!r} region and a speech recording (NAME.wav)")
+    if skipped and not args.quiet:
+        print(f"skipped {len(skipped)} session(s) without the {args.region} region or audio")
+
+    norm = None
+    if not args.no_znorm:
+        norm = ZNorm().fit(motion)
+        motion = [norm.transform(m) for m in motion]
+    model = ConstrainedDBN(n_states=args.states, n_constraints=len(labels), covariance=args.covariance,
+                           seed=args.seed, max_iter=args.max_iter, tol=args.tol, reg_covar=args.reg_covar,
+                           verbose=not args.quiet, region=args.region, constraint_labels=labels, fps=fps,
+                           motion_norm=norm)
+    try:
+        model.fit(speech, motion, constraint)
+    except ValueError as err:
+        raise TorchGestureError(f"training failed: {err}") from err
+    model.save(args.out)
+    counts = Counter(torch.cat(constraint).tolist())
+    frames = sum(counts.values())
+    used = ", ".join(f"{label} {counts.get(i, 0)}" for i, label in enumerate(labels))
+    print(f"{args.out}: {args.region} DBN, {args.states} states, constraints {labels}; {frames} speaking frames "
+          f"({frames / fps / 60:.1f} min at {fps:g} fps; {used}) in {len(speech)} runs; {model.n_iter_} EM iterations, "
+          f"log-likelihood per frame {model.history_[-1] / frames:.3f}{'' if model.converged_ else ' (not converged)'}")
+    return 0
+

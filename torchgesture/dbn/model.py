@@ -1,0 +1,709 @@
+"""The gesture-constrained DBN of Sadoughi & Busso (ICMI 2015, Section 6), trained by EM.
+
+A discrete hidden state ``H_t`` (16 states by default) has the observed constraint ``G_t`` (the
+target gesture at frame ``t``, or "none") as its parent, ``P(H_1 | G_1)`` and
+``P(H_t | H_{t-1}, G_t)``, and two continuous children, the speech prosody (6-D) and the motion
+(3-D head or 12-D hands), each a full-covariance Gaussian given ``H_t`` and independent of each
+other given ``H_t``. The emissions are shared by every constraint; the transitions depend on it.
+See ``docs/dbn.md`` for the diagram, the EM and the synthesis.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import FormatError
+from ..features import ZNorm
+from .inference import (
+    forward_backward,
+    quadratic_features,
+    quadratic_weights,
+    slerp_smooth,
+    viterbi,
+)
+
+__all__ = ["ConstrainedDBN"]
+
+_FORMAT = "torchgesture.ConstrainedDBN"
+_VERSION = 1
+#: A state with less than this many frames of posterior mass is re-seeded.
+_EMPTY = 1.0
+_PARAMS = ("prior_", "transition_", "speech_mean_", "speech_cov_", "motion_mean_", "motion_cov_", "mean_posture_")
+
+
+@dataclasses.dataclass
+class _Batch:
+    """Sequences padded to ``(B, T)``. The frames are kept as their :func:`quadratic_features`
+    about the batch mean ``ref`` (float64, zero rows in the padding), computed once: every emission
+    log-density and every moment of an EM iteration is then one matmul with them."""
+
+    speech: torch.Tensor            # (B*T, F_s) features of the speech frames
+    speech_ref: torch.Tensor        # (Ds,)
+    motion: torch.Tensor | None     # (B*T, F_m) features of the motion frames
+    motion_ref: torch.Tensor | None  # (Dm,)
+    constraint: torch.Tensor        # (B, T) long, 0 in the padding
+    lengths: torch.Tensor           # (B,) long
+    order: list[int]                # the sequence index of each row
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.constraint.shape)  # type: ignore[return-value]
+
+
+def _make_batches(speech, motion, constraint, batch_frames: int, device) -> list[_Batch]:
+    """Bucket sequences by length (longest first) into batches of at most ``batch_frames`` padded frames."""
+    order = sorted(range(len(speech)), key=lambda i: -speech[i].shape[0])
+    batches, current = [], []
+
+    def flush():
+        if not current:
+            return
+        B, T = len(current), speech[current[0]].shape[0]
+        lengths = torch.tensor([speech[i].shape[0] for i in current])
+        flat = torch.cat([b * T + torch.arange(int(n)) for b, n in enumerate(lengths)]).to(device)
+        cons = torch.zeros(B, T, dtype=torch.long)
+        for b, i in enumerate(current):
+            cons[b, : speech[i].shape[0]] = constraint[i]
+        feats = {}
+        for name, seqs in (("speech", speech), ("motion", motion)):
+            if seqs is None:
+                feats[name], feats[f"{name}_ref"] = None, None
+                continue
+            x = torch.cat([seqs[i] for i in current]).to(device, torch.float64)
+            ref = x.mean(0)
+            f = quadratic_features(x, ref)
+            feats[name] = f.new_zeros(B * T, f.shape[1]).index_copy_(0, flat, f)
+            feats[f"{name}_ref"] = ref
+        batches.append(_Batch(**feats, constraint=cons.to(device), lengths=lengths.to(device), order=list(current)))
+        current.clear()
+
+    for i in order:
+        if current and (len(current) + 1) * speech[current[0]].shape[0] > batch_frames:
+            flush()
+        current.append(i)
+    flush()
+    return batches
+
+
+def _normalise_rows(counts: torch.Tensor, allowed: torch.Tensor, *fallbacks: torch.Tensor) -> torch.Tensor:
+    """Rows of ``counts`` (masked to ``allowed``) normalised; an empty row takes the first fallback
+    (also masked) that is not empty."""
+    out = counts * allowed
+    total = out.sum(-1, keepdim=True)
+    for fb in fallbacks:
+        fb = (fb * allowed).expand_as(out)
+        out = torch.where(total > 0, out, fb)
+        total = out.sum(-1, keepdim=True)
+    return out / total
+
+
+def _cov_update(total: torch.Tensor, square: torch.Tensor, weight: torch.Tensor, reg: float, diag: bool):
+    """Mean shift and covariance from statistics centred on the current means."""
+    w = weight.clamp_min(1e-300)[:, None]
+    shift = total / w
+    cov = square / w[..., None] - shift[:, :, None] * shift[:, None, :]
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+    if diag:
+        cov = torch.diag_embed(torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0.0))
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    return shift, cov + reg * eye
+
+
+def _cholesky(cov: torch.Tensor, what: str) -> torch.Tensor:
+    L, info = torch.linalg.cholesky_ex(cov)
+    if bool((info > 0).any()):
+        bad = int(torch.nonzero(info > 0)[0, 0])
+        raise ValueError(f"the {what} covariance of state {bad} is not positive definite; increase reg_covar")
+    return L
+
+
+class ConstrainedDBN:
+    """Gesture-constrained DBN: hidden state driven by the constraint, emitting speech and motion.
+
+    Args:
+        n_states: hidden states ``S``.
+        n_constraints: constraint values ``G`` (e.g. 3 for head: none, nod, shake).
+        covariance: ``"full"`` (the paper's) or ``"diag"``, for both emissions.
+        seed: seeds the k-means initialisation.
+        max_iter: EM iterations at most.
+        tol: stop when the mean log-likelihood per frame improves by less than this (nats).
+        reg_covar: ridge added to every covariance diagonal (keeps constant channels finite).
+        exclusive_states: ``{constraint: n}`` reserves ``n`` states for a constraint (index or
+            label): they get zero prior and zero incoming transition probability under every other
+            constraint, and EM keeps those zeros (Sadoughi & Busso 2019). The shared states come
+            first, then each constraint's block in constraint order.
+        batch_frames: padded frames per forward–backward batch (memory ~ ``6 * 8 * S`` bytes each).
+        device: where the EM runs (``None``: CPU); parameters are kept on the CPU in float64.
+        verbose: show a tqdm progress bar.
+        region: metadata, e.g. ``"head"`` or ``"hands"`` (the CLI refuses a model of the other region).
+        constraint_labels: names of the constraint values (``len == n_constraints``).
+        fps: the motion frame rate the model was trained at (used to smooth synthesized motion).
+        motion_norm: a fitted :class:`~torchgesture.ZNorm` if the motion was z-normalised for
+            training; :meth:`synthesize` returns degrees through its inverse.
+
+    Learned attributes: ``prior_`` ``(G, S)``, ``transition_`` ``(G, S, S)`` (``[g, i, j]`` =
+    ``P(H_t = j | H_{t-1} = i, G_t = g)``), ``speech_mean_`` ``(S, Ds)``, ``speech_cov_``
+    ``(S, Ds, Ds)``, ``motion_mean_`` ``(S, Dm)``, ``motion_cov_`` ``(S, Dm, Dm)``,
+    ``mean_posture_`` ``(Dm,)`` (the training motion mean), ``history_`` (log-likelihood of every
+    iteration, before its M-step), ``n_iter_``, ``converged_``.
+
+    >>> g = torch.Generator().manual_seed(0)
+    >>> speech = [torch.randn(50, 6, generator=g) for _ in range(4)]
+    >>> motion = [s[:, :3] * 5 + torch.randn(50, 3, generator=g) for s in speech]
+    >>> constraint = [torch.zeros(50, dtype=torch.long) for _ in range(4)]
+    >>> model = ConstrainedDBN(n_states=3, n_constraints=2, max_iter=5).fit(speech, motion, constraint)
+    >>> model.transition_.shape, model.synthesize(speech[0], 0).shape
+    (torch.Size([2, 3, 3]), torch.Size([50, 3]))
+    """
+
+    def __init__(self, n_states: int = 16, n_constraints: int = 3, covariance: str = "full", seed: int = 0, *,
+                 max_iter: int = 100, tol: float = 1e-4, reg_covar: float = 1e-6,
+                 exclusive_states: dict | None = None, batch_frames: int = 1 << 19, device=None,
+                 verbose: bool = False, region: str | None = None, constraint_labels: Sequence[str] | None = None,
+                 fps: float | None = None, motion_norm: ZNorm | None = None):
+        if n_states < 1 or n_constraints < 1:
+            raise ValueError(f"need n_states >= 1 and n_constraints >= 1, got {n_states} and {n_constraints}")
+        if covariance not in ("full", "diag"):
+            raise ValueError(f"covariance must be 'full' or 'diag', got {covariance!r}")
+        if constraint_labels is not None and len(constraint_labels) != n_constraints:
+            raise ValueError(f"{len(constraint_labels)} constraint labels for {n_constraints} constraint values")
+        if reg_covar < 0 or max_iter < 0 or batch_frames < 1:
+            raise ValueError("reg_covar and max_iter must be >= 0 and batch_frames >= 1")
+        self.n_states, self.n_constraints, self.covariance, self.seed = n_states, n_constraints, covariance, seed
+        self.max_iter, self.tol, self.reg_covar = max_iter, tol, reg_covar
+        self.exclusive_states = dict(exclusive_states or {})
+        self.batch_frames, self.device, self.verbose = batch_frames, device, verbose
+        self.region = region
+        self.constraint_labels = list(constraint_labels) if constraint_labels is not None else None
+        self.fps, self.motion_norm = fps, motion_norm
+        self.history_: list[float] = []
+        self.summaries_: dict[str, torch.Tensor] | None = None
+        self._n_reseeded = 0
+        self._allowed()  # validate exclusive_states now
+
+    # ----------------------------------------------------------------- structure and input checks
+    def _constraint_index(self, value) -> int:
+        if isinstance(value, str):
+            labels = self.constraint_labels or []
+            if value not in labels:
+                raise ValueError(f"unknown constraint {value!r}; known: {', '.join(labels) or '(no labels)'}")
+            return labels.index(value)
+        value = int(value)
+        if not 0 <= value < self.n_constraints:
+            raise ValueError(f"constraint value {value} out of range [0, {self.n_constraints})"
+                             + (f" (labels: {', '.join(self.constraint_labels)})" if self.constraint_labels else ""))
+        return value
+
+    def _allowed(self) -> torch.Tensor:
+        """``(G, S)`` bool: which states each constraint may visit."""
+        G, S = self.n_constraints, self.n_states
+        counts = [0] * G
+        for key, n in self.exclusive_states.items():
+            counts[self._constraint_index(key)] += int(n)
+        if any(n < 0 for n in counts) or sum(counts) > S:
+            raise ValueError(f"exclusive_states {self.exclusive_states} need {sum(counts)} of {S} states")
+        shared = S - sum(counts)
+        if shared == 0 and min(counts) == 0:
+            raise ValueError("every constraint needs a state: leave some shared states or give each exclusive ones")
+        allowed = torch.zeros(G, S, dtype=torch.bool)
+        allowed[:, :shared] = True
+        start = shared
+        for g, n in enumerate(counts):
+            allowed[g, start:start + n] = True
+            start += n
+        return allowed
+
+    @property
+    def fitted(self) -> bool:
+        return all(hasattr(self, name) for name in _PARAMS)
+
+    def _check_fitted(self) -> None:
+        if not self.fitted:
+            raise RuntimeError("ConstrainedDBN is not fitted; call fit() (or load()) first")
+
+    def _sequences(self, speech, motion, constraint, need_motion: bool, fixed_dims: bool = True):
+        """Validate and listify; returns float tensors and long constraint tensors. With
+        ``fixed_dims`` (and a fitted model) the feature dimensions must be the model's."""
+        single = isinstance(speech, torch.Tensor)
+        speech = [speech] if single else list(speech)
+        if need_motion:
+            motion = [motion] if isinstance(motion, torch.Tensor) else list(motion)
+            if len(motion) != len(speech):
+                raise ValueError(f"{len(speech)} speech sequences but {len(motion)} motion sequences")
+        if single:
+            constraint = [constraint]
+        elif isinstance(constraint, (int, str, np.integer)) or (isinstance(constraint, torch.Tensor) and constraint.ndim == 0):
+            constraint = [constraint] * len(speech)
+        else:
+            constraint = list(constraint)
+        if len(constraint) != len(speech):
+            raise ValueError(f"{len(speech)} speech sequences but {len(constraint)} constraint sequences")
+        if not speech:
+            raise ValueError("no sequences")
+        known = fixed_dims and self.fitted
+        ds = self.speech_mean_.shape[1] if known else None
+        dm = self.motion_mean_.shape[1] if known else None
+        out_s, out_m, out_c = [], [], []
+        for i, s in enumerate(speech):
+            s = torch.as_tensor(s)
+            if s.ndim != 2 or s.shape[0] < 1:
+                raise ValueError(f"speech sequence {i} must be (T, D) with T >= 1, got shape {tuple(s.shape)}")
+            ds = s.shape[1] if ds is None else ds
+            if s.shape[1] != ds:
+                raise ValueError(f"speech sequence {i} has {s.shape[1]} features, expected {ds}")
+            if not torch.isfinite(s).all():
+                raise ValueError(f"speech sequence {i} contains NaN or infinite values")
+            T = s.shape[0]
+            if need_motion:
+                m = torch.as_tensor(motion[i])
+                if m.ndim != 2 or m.shape[0] != T:
+                    raise ValueError(f"motion sequence {i} must be ({T}, D) to match its speech, got shape {tuple(m.shape)}")
+                dm = m.shape[1] if dm is None else dm
+                if m.shape[1] != dm:
+                    raise ValueError(f"motion sequence {i} has {m.shape[1]} features, expected {dm}")
+                if not torch.isfinite(m).all():
+                    raise ValueError(f"motion sequence {i} contains NaN or infinite values")
+                out_m.append(m)
+            c = constraint[i]
+            if isinstance(c, (int, str, np.integer)) or (isinstance(c, torch.Tensor) and c.ndim == 0):
+                c = torch.full((T,), self._constraint_index(c.item() if isinstance(c, torch.Tensor) else c), dtype=torch.long)
+            else:
+                c = torch.as_tensor(c)
+                if c.dtype.is_floating_point or c.dtype == torch.bool or c.dtype.is_complex:
+                    raise ValueError(f"constraint sequence {i} must hold integers, got dtype {c.dtype}")
+                if c.shape != (T,):
+                    raise ValueError(f"constraint sequence {i} must be ({T},) to match its speech, got shape {tuple(c.shape)}")
+                c = c.long()
+                bad = (c < 0) | (c >= self.n_constraints)
+                if bad.any():
+                    self._constraint_index(int(c[bad][0]))  # raises with the range and labels
+            out_s.append(s)
+            out_c.append(c)
+        return single, out_s, (out_m if need_motion else None), out_c
+
+    def _batches(self, speech, motion, constraint) -> list[_Batch]:
+        return _make_batches(speech, motion, constraint, self.batch_frames, self._device)
+
+    @property
+    def _device(self) -> torch.device:
+        return torch.device(self.device) if self.device is not None else torch.device("cpu")
+
+    # ------------------------------------------------------------------------- initialisation
+    def _kmeans(self, Z: torch.Tensor, k: int, rng: np.random.Generator) -> torch.Tensor:
+        """``k`` centres of ``Z`` (z-scored frames): k-means++/Lloyd on at most 100k frames."""
+        from sklearn.cluster import KMeans
+        from sklearn.exceptions import ConvergenceWarning
+
+        n = Z.shape[0]
+        if n <= k:
+            idx = rng.integers(n, size=k)
+            return Z[idx] + 1e-3 * torch.from_numpy(rng.standard_normal((k, Z.shape[1])))
+        sample = Z[rng.choice(n, size=100_000, replace=False)] if n > 100_000 else Z
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            km = KMeans(n_clusters=k, n_init=1, random_state=int(rng.integers(2**31 - 1))).fit(sample.numpy())
+        return torch.from_numpy(km.cluster_centers_).double()
+
+    def _initialize(self, speech, motion, constraint) -> None:
+        """k-means on the z-scored ``[speech, motion]`` frames; per-cluster centred covariances;
+        transitions and priors from the cluster label sequences with add-one smoothing (so no
+        allowed probability starts at zero, which EM could never undo)."""
+        G, S = self.n_constraints, self.n_states
+        allowed = self._allowed()
+        ds = speech[0].shape[1]
+        X = torch.cat([torch.cat([s.double(), m.double()], 1) for s, m in zip(speech, motion)])
+        g_all = torch.cat(constraint)
+        D = X.shape[1]
+        mu, sd = X.mean(0), X.std(0, unbiased=False)
+        sd = torch.where(sd > 1e-12, sd, torch.ones_like(sd))
+        Z = (X - mu) / sd
+        rng = np.random.default_rng(self.seed)
+        centres = torch.zeros(S, D, dtype=torch.float64)
+        shared = allowed.all(0)
+        if shared.any():
+            centres[shared] = self._kmeans(Z, int(shared.sum()), rng)
+        for g in range(G):
+            own = allowed[g] & ~shared
+            if own.any():
+                frames = Z[g_all == g]
+                centres[own] = self._kmeans(frames if frames.shape[0] else Z, int(own.sum()), rng)
+        dist = torch.cdist(Z, centres)
+        dist[~allowed[g_all]] = math.inf
+        labels = dist.argmin(1)
+
+        global_cov = torch.cov(X.T, correction=0).reshape(D, D)
+        means = centres * sd + mu
+        covs = global_cov.expand(S, D, D).clone()
+        for s in range(S):
+            pts = X[labels == s]
+            if pts.shape[0] >= 1:
+                means[s] = pts.mean(0)
+            if pts.shape[0] >= 2 * D:
+                covs[s] = torch.cov(pts.T, correction=0).reshape(D, D)
+        if self.covariance == "diag":
+            covs = torch.diag_embed(torch.diagonal(covs, dim1=-2, dim2=-1))
+        eye = torch.eye(D, dtype=torch.float64)
+        covs = covs + self.reg_covar * eye
+
+        trans = torch.zeros(G, S, S, dtype=torch.float64)
+        start = 0
+        for c in constraint:
+            lab = labels[start:start + c.shape[0]]
+            if c.shape[0] > 1:
+                trans.index_put_((c[1:], lab[:-1], lab[1:]), torch.ones(c.shape[0] - 1, dtype=torch.float64), accumulate=True)
+            start += c.shape[0]
+        occ = torch.zeros(G, S, dtype=torch.float64).index_put_((g_all, labels), torch.ones(len(labels), dtype=torch.float64), accumulate=True)
+        A = allowed.double()
+        self.transition_ = _normalise_rows(trans + A[:, None, :], A[:, None, :])
+        self.prior_ = _normalise_rows(occ + A, A)
+        self.speech_mean_, self.motion_mean_ = means[:, :ds].contiguous(), means[:, ds:].contiguous()
+        self.speech_cov_, self.motion_cov_ = covs[:, :ds, :ds].contiguous(), covs[:, ds:, ds:].contiguous()
+        self.mean_posture_ = X[:, ds:].mean(0)
+
+    # ----------------------------------------------------------------------------------- EM
+    def _emission(self, batch: _Batch, params: dict, with_motion: bool) -> torch.Tensor:
+        log_b = batch.speech @ quadratic_weights(params["speech_mean_"], params["speech_chol"], batch.speech_ref)
+        if with_motion:
+            log_b += batch.motion @ quadratic_weights(params["motion_mean_"], params["motion_chol"], batch.motion_ref)
+        return log_b.view(*batch.shape, -1)
+
+    def _device_params(self) -> dict:
+        dev = self._device
+        p = {name: getattr(self, name).to(dev) for name in _PARAMS}
+        p["speech_chol"] = _cholesky(p["speech_cov_"], "speech")
+        p["motion_chol"] = _cholesky(p["motion_cov_"], "motion")
+        return p
+
+    def _empty_summaries(self, ds: int, dm: int) -> dict[str, torch.Tensor]:
+        G, S = self.n_constraints, self.n_states
+        z = lambda *shape: torch.zeros(*shape, dtype=torch.float64, device=self._device)
+        return {"log_likelihood": z(()), "n_frames": z(()), "start": z(G, S), "occupancy": z(G, S),
+                "xi": z(G, S, S), "speech_sum": z(S, ds), "speech_sq": z(S, ds, ds),
+                "motion_sum": z(S, dm), "motion_sq": z(S, dm, dm)}
+
+    @staticmethod
+    def _moments(feat: torch.Tensor, ref: torch.Tensor, gamma: torch.Tensor, centre: torch.Tensor):
+        """``sum_n gamma_ns (x_n - c_s)`` and ``sum_n gamma_ns (x_n - c_s)(x_n - c_s)^T`` from the
+        quadratic features of ``x`` about ``ref``: one ``(S, N) @ (N, F)`` matmul, then an exact
+        shift from ``ref`` to the centres (the current means, the same on every shard)."""
+        S, D = centre.shape
+        m = gamma.T @ feat  # (S, F): sum g y_i y_j (i <= j), sum g y, sum g
+        i, j = torch.triu_indices(D, D, device=feat.device)
+        yy = feat.new_zeros(S, D, D)
+        yy[:, i, j] = m[:, : len(i)]
+        yy[:, j, i] = m[:, : len(i)]
+        y1, w = m[:, len(i):len(i) + D], m[:, -1]
+        d = centre - ref  # the centre in y coordinates
+        first = y1 - w[:, None] * d
+        outer = y1[:, :, None] * d[:, None, :]
+        second = yy - outer - outer.transpose(1, 2) + w[:, None, None] * d[:, :, None] * d[:, None, :]
+        return first, second
+
+    def _summarize_batches(self, batches: list[_Batch]) -> float:
+        params = self._device_params()
+        if self.summaries_ is None:
+            self.summaries_ = self._empty_summaries(params["speech_mean_"].shape[1], params["motion_mean_"].shape[1])
+        st = self.summaries_
+        total = 0.0
+        for batch in batches:
+            fb = forward_backward(self._emission(batch, params, True), batch.constraint, batch.lengths,
+                                  params["prior_"], params["transition_"])
+            # gamma is zero in the padding, so padded rows add nothing to any statistic
+            B, T = batch.shape
+            gamma = fb.gamma.reshape(B * T, -1)
+            ll = fb.log_likelihood.sum()
+            total += float(ll)
+            st["log_likelihood"] += ll
+            st["n_frames"] += batch.lengths.sum()
+            G = self.n_constraints
+            st["start"] += torch.nn.functional.one_hot(batch.constraint[:, 0], G).to(gamma).T @ fb.gamma[:, 0]
+            st["occupancy"] += torch.nn.functional.one_hot(batch.constraint.reshape(-1), G).to(gamma).T @ gamma
+            st["xi"] += fb.xi
+            for name in ("speech", "motion"):
+                first, second = self._moments(getattr(batch, name), getattr(batch, f"{name}_ref"), gamma,
+                                              params[f"{name}_mean_"])
+                st[f"{name}_sum"] += first
+                st[f"{name}_sq"] += second
+        if not math.isfinite(total):
+            raise FloatingPointError("non-finite log-likelihood in the E-step")
+        return total
+
+    def summarize(self, speech, motion, constraint) -> float:
+        """E-step on some sequences: add their sufficient statistics to ``summaries_``.
+
+        The statistics (posterior counts, expected transitions per constraint, and moments centred
+        on the current means, all float64) are additive: summarising shards one after another, or
+        summing the ``summaries_`` of several copies of the model, gives the same
+        :meth:`from_summaries` update as summarising everything at once.
+
+        Returns:
+            the log-likelihood of these sequences under the current parameters.
+        """
+        self._check_fitted()
+        _, s, m, c = self._sequences(speech, motion, constraint, need_motion=True)
+        return self._summarize_batches(self._batches(s, m, c))
+
+    def from_summaries(self) -> None:
+        """M-step from ``summaries_`` (then cleared).
+
+        Priors and transitions are the normalised expected counts (zeros of the structure stay
+        zero); a constraint that never starts a sequence takes its occupancy as prior, and a
+        transition row without counts takes the row pooled over constraints. Means and covariances
+        are the posterior-weighted moments plus ``reg_covar`` on the diagonal. A state with less
+        than one frame of posterior mass is re-seeded by splitting the heaviest state with the same
+        constraint pattern along its principal axes.
+        """
+        self._check_fitted()
+        if self.summaries_ is None:
+            raise RuntimeError("from_summaries() needs summarize() first")
+        st = {k: v.detach().to("cpu", torch.float64) for k, v in self.summaries_.items()}
+        self.summaries_ = None
+        allowed = self._allowed().double()
+        occ = st["occupancy"]
+        weight = occ.sum(0)
+        prior = _normalise_rows(st["start"], allowed, occ, occ.sum(0, keepdim=True), self.prior_)
+        transition = _normalise_rows(st["xi"], allowed[:, None, :], st["xi"].sum(0, keepdim=True), self.transition_)
+        diag = self.covariance == "diag"
+        ds, cs = _cov_update(st["speech_sum"], st["speech_sq"], weight, self.reg_covar, diag)
+        dm, cm = _cov_update(st["motion_sum"], st["motion_sq"], weight, self.reg_covar, diag)
+        sm, mm = self.speech_mean_ + ds, self.motion_mean_ + dm
+        full = weight >= _EMPTY
+        if full.any():
+            self.mean_posture_ = (weight[full, None] * mm[full]).sum(0) / weight[full].sum()
+        # states without data keep their previous emissions until re-seeded
+        keep = ~full
+        sm[keep], mm[keep] = self.speech_mean_[keep], self.motion_mean_[keep]
+        cs[keep], cm[keep] = self.speech_cov_[keep], self.motion_cov_[keep]
+        self.prior_, self.transition_ = prior, transition
+        self.speech_mean_, self.speech_cov_, self.motion_mean_, self.motion_cov_ = sm, cs, mm, cm
+        self._n_reseeded = self._reseed(weight)
+
+    def _reseed(self, weight: torch.Tensor) -> int:
+        """Split heavy states into the empty ones; returns how many were re-seeded."""
+        allowed = self._allowed()
+        weight = weight.clone()
+        count = 0
+        for s in torch.nonzero(weight < _EMPTY).flatten().tolist():
+            same = (allowed == allowed[:, s:s + 1]).all(0) & (weight >= 2 * _EMPTY)
+            if not same.any():
+                continue
+            count += 1
+            k = int(torch.where(same, weight, torch.full_like(weight, -1.0)).argmax())
+            for mean, cov in ((self.speech_mean_, self.speech_cov_), (self.motion_mean_, self.motion_cov_)):
+                lam, vec = torch.linalg.eigh(cov[k])
+                mean[s] = mean[k] + lam[-1].clamp_min(0).sqrt() * vec[:, -1]
+                cov[s] = cov[k]
+            self.prior_[:, k] /= 2
+            self.prior_[:, s] = self.prior_[:, k]
+            self.transition_[:, :, k] /= 2
+            self.transition_[:, :, s] = self.transition_[:, :, k]
+            self.transition_[:, s, :] = self.transition_[:, k, :]
+            weight[k] /= 2
+            weight[s] = weight[k]
+            # the empty state's own old mass is overwritten: renormalise
+            self.prior_ /= self.prior_.sum(-1, keepdim=True)
+            self.transition_ /= self.transition_.sum(-1, keepdim=True)
+        return count
+
+    def fit(self, speech, motion, constraint, warm_start: bool = False) -> ConstrainedDBN:
+        """Train by EM on full observations (speech, motion and constraint observed).
+
+        Args:
+            speech: list of ``(T_i, Ds)`` tensors (or one tensor).
+            motion: list of ``(T_i, Dm)`` tensors.
+            constraint: list of ``(T_i,)`` long tensors (or one int/label per sequence).
+            warm_start: continue from the current parameters instead of re-initialising.
+
+        Returns:
+            self, with ``history_``, ``n_iter_`` and ``converged_`` set.
+        """
+        from tqdm.auto import tqdm
+
+        warm = warm_start and self.fitted
+        _, s, m, c = self._sequences(speech, motion, constraint, need_motion=True, fixed_dims=warm)
+        if not warm:
+            self._initialize(s, m, c)
+        batches = self._batches(s, m, c)
+        n_frames = sum(x.shape[0] for x in s)
+        self.history_, self.converged_, self.n_iter_ = [], False, 0
+        self.summaries_ = None
+        bar = tqdm(range(self.max_iter), desc="EM", unit="it", disable=not self.verbose)
+        reseeded = False
+        for _ in bar:
+            ll = self._summarize_batches(batches)
+            self.from_summaries()
+            self.history_.append(ll)
+            self.n_iter_ += 1
+            bar.set_postfix(ll_per_frame=f"{ll / n_frames:.4f}")
+            # a re-seed may lower the likelihood once; that is no sign of convergence
+            if len(self.history_) > 1 and not reseeded and (ll - self.history_[-2]) / n_frames < self.tol:
+                self.converged_ = True
+                break
+            reseeded = self._n_reseeded > 0
+        bar.close()
+        return self
+
+    def log_likelihood(self, speech, motion, constraint) -> float:
+        """Total log-likelihood (natural log) of sequences under the model."""
+        self._check_fitted()
+        _, s, m, c = self._sequences(speech, motion, constraint, need_motion=True)
+        params = self._device_params()
+        total = 0.0
+        for batch in self._batches(s, m, c):
+            fb = forward_backward(self._emission(batch, params, True), batch.constraint, batch.lengths,
+                                  params["prior_"], params["transition_"], backward=False)
+            total += float(fb.log_likelihood.sum())
+        return total
+
+    # ------------------------------------------------------------------------------ synthesis
+    def synthesize(self, speech, constraint, speaking=None, method: str = "mmse",
+                   smoothing: float | None = None, fps: float | None = None):
+        """Motion from speech and the constraint (motion hidden).
+
+        Each run of speaking frames is an independent sequence; the posterior over states given
+        the speech alone (the motion is marginalised out, which the block-diagonal emission makes
+        exact) gives the motion:
+
+        * ``method="mmse"`` (default): the posterior-mean motion ``sum_s gamma_t(s) mu_s``, the
+          minimum mean-squared-error estimate — it uses every state's posterior, varies smoothly
+          and is what "propagating the evidence through the network" yields;
+        * ``method="viterbi"``: the motion mean of the most likely state path (sharper, but
+          piecewise constant until smoothed).
+
+        Silent frames (``speaking`` False) take the average training posture. The result is
+        converted back through ``motion_norm`` (if any) and smoothed by :func:`slerp_smooth`.
+
+        Args:
+            speech: ``(T, Ds)`` tensor or a list of them.
+            constraint: per sequence a ``(T,)`` long tensor, an int, or a label.
+            speaking: per sequence a ``(T,)`` bool tensor (``None``: all frames speak).
+            method: ``"mmse"`` or ``"viterbi"``.
+            smoothing: slerp filter time constant in seconds; ``None`` means 0.1 s when a frame
+                rate is known (``fps`` or the model's), else no smoothing; ``0`` disables.
+            fps: frame rate of the speech features (default: the model's).
+
+        Returns:
+            ``(T, Dm)`` float32 (a list of them for a list input).
+        """
+        self._check_fitted()
+        if method not in ("mmse", "viterbi"):
+            raise ValueError(f"method must be 'mmse' or 'viterbi', got {method!r}")
+        single, s_list, _, c_list = self._sequences(speech, None, constraint, need_motion=False)
+        if speaking is None:
+            sp_list = [torch.ones(x.shape[0], dtype=torch.bool) for x in s_list]
+        else:
+            sp_list = [speaking] if isinstance(speaking, torch.Tensor) and single else list(speaking)
+            if len(sp_list) != len(s_list):
+                raise ValueError(f"{len(s_list)} speech sequences but {len(sp_list)} speaking masks")
+            sp_list = [torch.as_tensor(m, dtype=torch.bool) for m in sp_list]
+            for i, (m, x) in enumerate(zip(sp_list, s_list)):
+                if m.shape != (x.shape[0],):
+                    raise ValueError(f"speaking mask {i} must be ({x.shape[0]},), got shape {tuple(m.shape)}")
+        fps = fps or self.fps
+        if smoothing is None:
+            smoothing = 0.1 if fps else 0.0
+        dm = self.motion_mean_.shape[1]
+        if smoothing > 0 and (not fps or dm % 3):
+            raise ValueError("slerp smoothing needs a frame rate (fps=) and Euler triplets (motion dimension % 3 == 0); "
+                             "pass smoothing=0 to disable it")
+
+        segs, seg_s, seg_c = [], [], []
+        for i, (x, c, m) in enumerate(zip(s_list, c_list, sp_list)):
+            edges = torch.diff(torch.cat([torch.zeros(1, dtype=torch.int8), m.to(torch.int8), torch.zeros(1, dtype=torch.int8)]))
+            for a, b in zip(torch.nonzero(edges == 1).flatten().tolist(), torch.nonzero(edges == -1).flatten().tolist()):
+                segs.append((i, a, b))
+                seg_s.append(x[a:b])
+                seg_c.append(c[a:b])
+        outputs = [self.mean_posture_.expand(x.shape[0], dm).clone() for x in s_list]
+        if segs:
+            params = self._device_params()
+            for batch in self._batches(seg_s, None, seg_c):
+                log_b = self._emission(batch, params, with_motion=False)
+                if method == "mmse":
+                    gamma = forward_backward(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"]).gamma
+                    motion = gamma @ params["motion_mean_"]
+                else:
+                    paths = viterbi(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"])[0]
+                    motion = params["motion_mean_"][paths]
+                motion = motion.cpu()
+                for b, j in enumerate(batch.order):
+                    i, a, e = segs[j]
+                    outputs[i][a:e] = motion[b, : e - a]
+        result = []
+        for out in outputs:
+            if self.motion_norm is not None:
+                out = self.motion_norm.inverse_transform(out.float()).double()
+            if smoothing > 0:
+                out = slerp_smooth(out, fps, smoothing)
+            result.append(out.float())
+        return result[0] if single else result
+
+    # ---------------------------------------------------------------------------- persistence
+    def _config(self) -> dict:
+        return {"n_states": self.n_states, "n_constraints": self.n_constraints, "covariance": self.covariance,
+                "seed": self.seed, "max_iter": self.max_iter, "tol": self.tol, "reg_covar": self.reg_covar,
+                "exclusive_states": dict(self.exclusive_states), "batch_frames": self.batch_frames,
+                "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write parameters and metadata to a torch file (atomically: temp file, then ``os.replace``)."""
+        self._check_fitted()
+        path = Path(path)
+        payload = {
+            "format": _FORMAT, "version": _VERSION, "config": self._config(),
+            "params": {name: getattr(self, name).clone() for name in _PARAMS},
+            "motion_norm": None if self.motion_norm is None else
+            {"mean": self.motion_norm.mean_.clone(), "std": self.motion_norm.std_.clone()},
+            "fit": {"history": list(self.history_), "n_iter": getattr(self, "n_iter_", 0),
+                    "converged": getattr(self, "converged_", False)},
+        }
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(payload, f)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ConstrainedDBN:
+        """Read a model written by :meth:`save`.
+
+        Raises:
+            FormatError: not such a file, or an incompatible version.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FormatError(path, "no such file")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # pickle/zip errors of every kind
+            raise FormatError(path, f"not a torch file: {err}") from err
+        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+            raise FormatError(path, f"not a {_FORMAT} model")
+        if payload.get("version") != _VERSION:
+            raise FormatError(path, f"model version {payload.get('version')} is not supported (expected {_VERSION})")
+        config = payload["config"]
+        norm = None
+        if payload["motion_norm"] is not None:
+            norm = ZNorm()
+            norm.mean_, norm.std_ = payload["motion_norm"]["mean"], payload["motion_norm"]["std"]
+        model = cls(**config, motion_norm=norm)
+        missing = [n for n in _PARAMS if n not in payload["params"]]
+        if missing:
+            raise FormatError(path, f"missing parameters: {', '.join(missing)}")
+        for name in _PARAMS:
+            setattr(model, name, payload["params"][name].double())
+        fit = payload["fit"]
+        model.history_, model.n_iter_, model.converged_ = list(fit["history"]), int(fit["n_iter"]), bool(fit["converged"])
+        return model
