@@ -36,4 +36,7 @@ nav:
       - Annotations and audio: data-formats-annotations.md
   - Architecture: architecture.md
   - Retrieval stages: stages.md
+  - DTAK: dtak.md
+  - Synthetic corpus: synthetic-corpus.md
+  - Speech-driven DBN: dbn.md
   - API reference: api.md

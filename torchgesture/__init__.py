@@ -9,6 +9,7 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 from .dbn import ConstrainedDBN, SlerpSmooth
+from .dtak import DTAK, MultiScaleDTAK
 from .errors import FormatError, TorchGestureError
 from .features import ZNorm, resample
 from .io import Corpus, Session, Span, read_motion
@@ -24,5 +25,6 @@ __all__ = [
     "ZNorm", "resample",
     "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
     "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter",
+    "DTAK", "MultiScaleDTAK",
     "ConstrainedDBN", "SlerpSmooth", "Prosody", "ProsodyFeatures",
 ]

@@ -5,6 +5,7 @@ Each has a thin ``nn.Module`` twin in the module that defines it.
 from __future__ import annotations
 
 from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
+from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
 from .features import resample
 from .io.bvh import forward_kinematics
 from .io.skeletons import region_features
@@ -20,6 +21,7 @@ __all__ = [
     "lbg_vq", "collapse_runs", "temporal_reduction", "reduce_span", "original_span",
     "multiscale_segments",
     "segment_std", "prefilter_mask",
+    "dtak", "cdist_dtak", "multiscale_dtak", "gaussian_frame_kernel", "adaptive_sigma",
     "prosody_features", "prosody_from_file",
     "forward_backward", "viterbi", "gaussian_log_prob", "slerp_smooth",
 ]
