@@ -14,6 +14,8 @@ $(STAMP):
 	# torch first: the CPU 2.13.0 build on disk; a bare `torch` requirement would pull a CUDA build
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[render,dev]'
+	# pyrender pins PyOpenGL 3.1.0; the OSMesa fallback needs >= 3.1.5 (EGL works with both)
+	$(PY) -m pip install -q --no-deps 'PyOpenGL==3.1.9'
 	rm -f $(VENV)/.installed-*; touch $(STAMP)
 
 demo: $(STAMP)
