@@ -39,4 +39,5 @@ nav:
   - DTAK: dtak.md
   - Synthetic corpus: synthetic-corpus.md
   - Speech-driven DBN: dbn.md
+  - Rendering: rendering.md
   - API reference: api.md
