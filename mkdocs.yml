@@ -40,4 +40,5 @@ nav:
   - Synthetic corpus: synthetic-corpus.md
   - Speech-driven DBN: dbn.md
   - Rendering: rendering.md
+  - Generators and distributed EM: models.md
   - API reference: api.md

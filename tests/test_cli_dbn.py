@@ -7,7 +7,7 @@ import soundfile
 import torch
 
 from torchgesture.cli.__main__ import main
-from torchgesture.cli.train_dbn import _constraints
+from torchgesture.generators import frame_constraints
 from torchgesture.dbn import ConstrainedDBN
 from torchgesture.io import Span, read_motion
 from torchgesture.io.annotations import write_csv, write_textgrid
@@ -86,7 +86,7 @@ def test_train_dbn_reports(corpus, tmp_path, capsys):
 
 def test_constraints_paint_highest_score_last():
     spans = [Span(0.0, 1.0, "shake", "s", 0.5), Span(0.5, 1.5, "nod", "s", 0.9), Span(1.2, 2.0, "shake", "s", None)]
-    g = _constraints(spans, ["none", "nod", "shake"], n_frames=25, fps=10.0)
+    g = frame_constraints(spans, ["none", "nod", "shake"], n_frames=25, fps=10.0)
     assert g.tolist() == [2] * 5 + [1] * 10 + [2] * 5 + [0] * 5
 
 

@@ -12,6 +12,7 @@ from .dbn import ConstrainedDBN, SlerpSmooth
 from .dtak import DTAK, MultiScaleDTAK
 from .errors import FormatError, TorchGestureError
 from .features import ZNorm, resample
+from .generators import MotionGenerator, load_generator
 from .io import Corpus, Session, Span, read_motion
 from .io.bvh import ForwardKinematics
 from .prefilter import OneClassPrefilter, Prefilter
@@ -26,5 +27,5 @@ __all__ = [
     "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
     "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter",
     "DTAK", "MultiScaleDTAK",
-    "ConstrainedDBN", "SlerpSmooth", "Prosody", "ProsodyFeatures",
+    "ConstrainedDBN", "SlerpSmooth", "MotionGenerator", "load_generator", "Prosody", "ProsodyFeatures",
 ]

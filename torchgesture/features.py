@@ -1,7 +1,6 @@
 """Region features: corpus-wide z-normalisation and frame-rate conversion."""
 from __future__ import annotations
 
-import os
 from typing import Iterable
 
 import torch

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
 from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
+from .evaluate_synthesis import canonical_correlation, velocity_statistics
 from .features import resample
 from .io.bvh import forward_kinematics
 from .io.skeletons import region_features
@@ -24,4 +25,5 @@ __all__ = [
     "dtak", "cdist_dtak", "multiscale_dtak", "gaussian_frame_kernel", "adaptive_sigma",
     "prosody_features", "prosody_from_file",
     "forward_backward", "viterbi", "gaussian_log_prob", "slerp_smooth",
+    "canonical_correlation", "velocity_statistics",
 ]

@@ -1,10 +1,10 @@
-"""Synthesize head or hand motion from speech with a trained gesture-constrained DBN.
+"""Synthesize head or hand motion from speech with a trained generator (the DBN, or a GRU).
 
-The prosody of AUDIO (F0, energy and their derivatives at the model's frame rate) drives the DBN
-under one constraint for the whole recording ("none" for unconstrained motion). Frames outside
-speech (voice activity, or the words of --textgrid) take the average posture; the result is
-smoothed by slerp. OUT.npz holds `fps` and the region in degrees; OUT.bvh is a take on
-torchgesture's default skeleton (or --reference). See docs/dbn.md.
+The prosody of AUDIO (F0, energy and their derivatives at the model's frame rate) drives the
+model under one constraint for the whole recording ("none" for unconstrained motion). Frames
+outside speech (voice activity, or the words of --textgrid) take the average posture; the result
+is smoothed by slerp. OUT.npz holds `fps` and the region in degrees; OUT.bvh is a take on
+torchgesture's default skeleton (or --reference). See docs/dbn.md and docs/models.md.
 
 example:
   torchgesture synthesize --model head.pt --audio speech.wav --constraint nod --out nod.bvh
@@ -15,7 +15,7 @@ import argparse
 import math
 
 NAME = "synthesize"
-HELP = "drive head or hand motion from a speech recording with a trained DBN"
+HELP = "drive head or hand motion from a speech recording with a trained DBN or generator"
 
 
 def _non_negative(text: str) -> float:
@@ -29,15 +29,17 @@ def _non_negative(text: str) -> float:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--model", required=True, help="model file written by `torchgesture train-dbn`")
+    parser.add_argument("--model", required=True,
+                        help="model file written by `torchgesture train-dbn` or `torchgesture train-generator`")
     parser.add_argument("--audio", required=True, help="speech recording (WAV or any libsndfile format)")
     parser.add_argument("--constraint", default="none", help="target gesture label, or 'none' (default)")
     parser.add_argument("--out", required=True, help="output motion: .npz (fps + region) or .bvh")
     parser.add_argument("--region", choices=("head", "hands"), default=None,
                         help="refuse a model trained for another region")
     parser.add_argument("--textgrid", default=None, help="word alignment (TextGrid) to decide the speaking frames")
-    parser.add_argument("--method", choices=("mmse", "viterbi"), default="mmse",
-                        help="posterior-mean motion (default) or the motion of the Viterbi state path")
+    parser.add_argument("--method", choices=("mmse", "viterbi"), default=None,
+                        help="DBN only: posterior-mean motion (mmse, the default) or the motion of the Viterbi "
+                             "state path")
     parser.add_argument("--smoothing", type=_non_negative, default=0.1,
                         help="slerp smoothing time constant in seconds, 0 = off (default 0.1)")
     parser.add_argument("--reference", default=None, help="BVH whose skeleton a .bvh output uses")
@@ -48,9 +50,15 @@ def run(args) -> int:
 
     from ..dbn import ConstrainedDBN
     from ..errors import TorchGestureError
+    from ..generators import load_generator
     from ..speech import prosody_from_file
 
-    model = ConstrainedDBN.load(args.model)
+    model = load_generator(args.model)
+    options = {"smoothing": args.smoothing}
+    if args.method is not None:
+        if not isinstance(model, ConstrainedDBN):
+            raise TorchGestureError(f"{args.model}: --method applies to DBN models only")
+        options["method"] = args.method
     if model.region not in ("head", "hands"):
         raise TorchGestureError(f"{args.model}: the model does not name its region (head or hands)")
     if args.region is not None and model.region != args.region:
@@ -67,8 +75,7 @@ def run(args) -> int:
         raise TorchGestureError(f"{out}: the output must be .npz or .bvh, got {suffix or 'no suffix'!r}")
 
     prosody = prosody_from_file(args.audio, model.fps, textgrid=args.textgrid)
-    motion = model.synthesize(prosody.features, labels.index(args.constraint), speaking=prosody.speaking,
-                              method=args.method, smoothing=args.smoothing)
+    motion = model.synthesize(prosody.features, labels.index(args.constraint), speaking=prosody.speaking, **options)
     if suffix == ".npz":
         from ..io.npz import write_npz
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 
+
 NAME = "train-dbn"
 HELP = "train the gesture-constrained DBN (speech -> head or hands) on retrieved gestures"
 
@@ -45,6 +46,8 @@ def add_arguments(parser) -> None:
                         help="retrieved gestures, CSV session,start,end,label[,score] in seconds; labels become "
                              "the constraint values (plus 'none')")
     parser.add_argument("--region", choices=("head", "hands"), required=True, help="body region to drive")
+    parser.add_argument("--labels", nargs="+", default=None, metavar="LABEL",
+                        help="only these detection labels become constraint values (default: all)")
     parser.add_argument("--out", required=True, help="model file to write (.pt)")
     parser.add_argument("--states", type=_positive_int, default=16, help="hidden states (default 16, as the paper)")
     parser.add_argument("--covariance", choices=("full", "diag"), default="full", help="emission covariances (default full)")
@@ -60,74 +63,22 @@ def add_arguments(parser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _constraints(spans, labels: list[str], n_frames: int, fps: float):
-    """Per-frame constraint index: each span paints its frames, in increasing score order, so the
-    highest-scoring gesture wins where detections overlap (spans without a score lose)."""
-    import torch
-
-    g = torch.zeros(n_frames, dtype=torch.long)
-    for s in sorted(spans, key=lambda s: -math.inf if s.score is None else s.score):
-        a = min(max(round(s.start * fps), 0), n_frames)
-        b = min(max(round(s.end * fps), 0), n_frames)
-        g[a:b] = labels.index(s.label)
-    return g
-
-
-def _runs(mask):
-    import torch
-
-    edges = torch.diff(torch.cat([torch.zeros(1, dtype=torch.int8), mask.to(torch.int8), torch.zeros(1, dtype=torch.int8)]))
-    return list(zip(torch.nonzero(edges == 1).flatten().tolist(), torch.nonzero(edges == -1).flatten().tolist()))
-
 
 def run(args) -> int:
     from collections import Counter
 
     import torch
-    from tqdm.auto import tqdm
 
     from ..dbn import ConstrainedDBN
     from ..errors import TorchGestureError
-    from ..features import ZNorm, resample
-    from ..io import Corpus
-    from ..io.annotations import read_csv
-    from ..speech import prosody_from_file
+    from ..features import ZNorm
+    from ..generators import training_sequences
 
-    corpus = Corpus(args.corpus, profile=args.profile)
-    detections = [s for path in args.detections for s in read_csv(path)]
-    labels = ["none"] + sorted({s.label for s in detections} - {"none"})
-    by_session: dict[str, list] = {}
-    for s in detections:
-        by_session.setdefault(s.session, []).append(s)
-    unknown = sorted(set(by_session) - set(corpus.names))
-    if unknown:
-        print(f"warning: detections name sessions not in the corpus (ignored): {', '.join(unknown[:5])}"
-              f"{', ...' if len(unknown) > 5 else ''}")
-
-    fps = args.fps
-    speech, motion, constraint, skipped = [], [], [], []
-    for name in tqdm(corpus.names, desc="features", unit="session", disable=args.quiet):
-        session = corpus[name]
-        if args.region not in session.regions or session.audio_path is None:
-            skipped.append(name)
-            continue
-        x = session.region(args.region)
-        fps = fps or session.fps
-        if session.fps != fps:
-            x = resample(x, session.fps, fps, angles=True)
-        word_tiers = [k for k in session.tiers if "word" in k.lower()]
-        words = session.tiers[word_tiers[0]] if word_tiers else None
-        prosody = prosody_from_file(session.audio_path, fps, n_frames=x.shape[0], words=words)
-        g = _constraints(by_session.get(name, []), labels, x.shape[0], fps)
-        for a, b in _runs(prosody.speaking):
-            speech.append(prosody.features[a:b])
-            motion.append(x[a:b])
-            constraint.append(g[a:b])
-    if not speech:
-        raise TorchGestureError(f"{args.corpus}: no speaking frames to train on: no session has both the "
-                                f"{args.region!r} region and a speech recording (NAME.wav)")
-    if skipped and not args.quiet:
-        print(f"skipped {len(skipped)} session(s) without the {args.region} region or audio")
+    data = training_sequences(args.corpus, args.detections, args.region, fps=args.fps, labels=args.labels,
+                              profile=args.profile, progress=not args.quiet)
+    report_data(data, args.quiet)
+    labels, fps = data.labels, data.fps
+    speech, motion, constraint = data.runs()
 
     norm = None
     if not args.no_znorm:
@@ -150,3 +101,11 @@ def run(args) -> int:
           f"log-likelihood per frame {model.history_[-1] / frames:.3f}{'' if model.converged_ else ' (not converged)'}")
     return 0
 
+
+def report_data(data, quiet: bool) -> None:
+    """The warnings every trainer prints about its :class:`~torchgesture.generators.TrainingSequences`."""
+    if data.unknown:
+        print(f"warning: detections name sessions not in the corpus (ignored): {', '.join(data.unknown[:5])}"
+              f"{', ...' if len(data.unknown) > 5 else ''}")
+    if data.skipped and not quiet:
+        print(f"skipped {len(data.skipped)} session(s) without the {data.region} region or audio")

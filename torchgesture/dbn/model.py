@@ -525,20 +525,27 @@ class ConstrainedDBN:
         Returns:
             self, with ``history_``, ``n_iter_`` and ``converged_`` set.
         """
-        from tqdm.auto import tqdm
-
         warm = warm_start and self.fitted
         _, s, m, c = self._sequences(speech, motion, constraint, need_motion=True, fixed_dims=warm)
         if not warm:
             self._initialize(s, m, c)
-        batches = self._batches(s, m, c)
-        n_frames = sum(x.shape[0] for x in s)
+        return self._em(self._batches(s, m, c), sum(x.shape[0] for x in s))
+
+    def _em(self, batches: list[_Batch], n_frames: int, reduce=None) -> ConstrainedDBN:
+        """The EM loop of :meth:`fit` on prepared batches. ``reduce(summaries_)``, when given, runs
+        between every E-step and M-step and returns the log-likelihood the stopping rule uses:
+        :func:`torchgesture.distributed.fit_distributed` sums the statistics of all ranks there
+        (``n_frames`` is then the total over the ranks)."""
+        from tqdm.auto import tqdm
+
         self.history_, self.converged_, self.n_iter_ = [], False, 0
         self.summaries_ = None
         bar = tqdm(range(self.max_iter), desc="EM", unit="it", disable=not self.verbose)
         reseeded = False
         for _ in bar:
             ll = self._summarize_batches(batches)
+            if reduce is not None:
+                ll = reduce(self.summaries_)
             self.from_summaries()
             self.history_.append(ll)
             self.n_iter_ += 1
