@@ -12,7 +12,7 @@ import sys
 from ..errors import TorchGestureError
 
 #: Subcommand modules, in the order ``--help`` lists them.
-SUBCOMMANDS = ["info", "make_corpus", "train_dbn", "synthesize", "render", "train_generator"]
+SUBCOMMANDS = ["info", "make_corpus", "retrieve", "render", "train_dbn", "train_generator", "synthesize", "analyze"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,99 @@
+"""``torchgesture retrieve`` end to end on a small synthetic corpus."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchgesture.cli.__main__ import main
+from torchgesture.evaluate import precision_recall_f
+from torchgesture.io.annotations import read_annotations, read_csv, write_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def corpus(tmp_path_factory):
+    from torchgesture.datasets.synthetic import make_corpus
+
+    out = tmp_path_factory.mktemp("cli_retrieve") / "corpus"
+    make_corpus(out, minutes=4, seed=0)
+    return out
+
+
+def retrieve(corpus, out, *extra):
+    return main(["retrieve", str(corpus), "--examples", str(corpus / "examples.csv"), "--gesture", "shake",
+                 "--region", "head", "--out", str(out), "--quiet", *extra])
+
+
+def test_end_to_end_with_tuning_and_exports(corpus, tmp_path, capsys):
+    out = tmp_path / "shake.csv"
+    assert retrieve(corpus, out, "--tune", str(corpus / "truth.csv"), "--elan", str(tmp_path / "elan"),
+                    "--anvil", str(tmp_path / "anvil")) == 0
+    summary = capsys.readouterr().out.strip().splitlines()[-1]
+    assert summary.startswith("shake: ") and "detections in 3 sessions" in summary and "min searched" in summary
+    assert "3-fold CV by sessions" in summary and "% of frames kept" in summary
+    assert out.read_text().splitlines()[0] == "session,start,end,label,score"
+    det = read_csv(out)
+    assert det and {d.label for d in det} == {"shake"}
+    truth = read_csv(corpus / "truth.csv")
+    assert precision_recall_f(det, truth, "shake").f >= 0.5
+    threshold = float(summary.split("threshold ")[1].split()[0])
+    assert min(d.score for d in det) >= threshold * (1 - 1e-3)
+    eafs = sorted((tmp_path / "elan").glob("*.eaf"))
+    assert [p.stem for p in eafs] == sorted({d.session for d in det})
+    back = [s for p in eafs for s in read_annotations(p)["shake"]]
+    assert len(back) == len(det)
+    assert len(list((tmp_path / "anvil").glob("*.anvil"))) == len(eafs)
+
+
+def test_threshold_sessions_and_sigma(corpus, tmp_path, capsys):
+    low, high = tmp_path / "low.csv", tmp_path / "high.csv"
+    assert retrieve(corpus, low, "--threshold", "0.5", "--sessions", "synth_002") == 0
+    assert "threshold 0.5 (given)" in capsys.readouterr().out
+    assert retrieve(corpus, high, "--threshold", "0.7", "--sessions", "synth_002") == 0
+    lo, hi = read_csv(low), read_csv(high)
+    assert {d.session for d in lo} == {"synth_002"} and all(d.score >= 0.5 for d in lo)
+    assert set(hi) <= set(lo) and len(hi) < len(lo)  # a threshold filters the same suppressed candidates
+    assert retrieve(corpus, tmp_path / "paper.csv", "--sigma", "0.1", "--contrast") == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "sigma 0.1;" in line and "contrast on" in line and "examples only" in line
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--gesture", "wave"], "no examples labelled 'wave' (labels present: nod, regress, shake, so_what, to_fro)"),
+    (["--sessions", "synth_009"], "--sessions names unknown session(s) synth_009"),
+    (["--sigma", "wide"], "expected a positive number or one of median"),
+    (["--detrend", "-1"], "expected a positive number of seconds"),
+])
+def test_bad_input_exits_2(corpus, tmp_path, capsys, extra, message):
+    args = ["retrieve", str(corpus), "--examples", str(corpus / "examples.csv"), "--gesture", "shake",
+            "--region", "head", "--out", str(tmp_path / "x.csv"), "--quiet", *extra]
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_example_outside_the_corpus(corpus, tmp_path, capsys):
+    from torchgesture.io import Span
+
+    write_csv(tmp_path / "ex.csv", [Span(0, 1, "nod", "elsewhere"), Span(1, 2, "nod", "synth_000")])
+    assert main(["retrieve", str(corpus), "--examples", str(tmp_path / "ex.csv"), "--gesture", "nod", "--region",
+                 "head", "--out", str(tmp_path / "x.csv"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "ex.csv: example session(s) elsewhere not in corpus" in err and not (tmp_path / "x.csv").exists()
+
+
+def test_console_command(corpus, tmp_path):
+    """The installed form: ``python -m torchgesture.cli`` with the arguments external checks use."""
+    out = tmp_path / "nod.csv"
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-m", "torchgesture.cli", "retrieve", str(corpus), "--examples",
+                           str(corpus / "examples.csv"), "--gesture", "nod", "--region", "head", "--tune",
+                           str(corpus / "truth.csv"), "--out", str(out)], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "nod: " in proc.stdout and read_csv(out)
+    assert "scoring nod" in proc.stderr  # the progress bar

@@ -1,0 +1,347 @@
+"""The composed two-step detector: suppression, threshold cross-validation, retrieval quality, errors."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchgesture.errors import FormatError
+from torchgesture.evaluate import precision_recall_f
+from torchgesture.io import Span
+from torchgesture.io.annotations import read_csv, write_csv
+from torchgesture.io.npz import write_npz
+from torchgesture.reduce import Reduction
+from torchgesture.retrieval import (
+    GestureRetriever, SessionScores, apply_threshold, best_threshold, candidate_spans, fit_threshold, greedy_nms,
+    loo_scores,
+)
+from torchgesture.segment import multiscale_segments
+
+
+@pytest.fixture(scope="session")
+def corpus(tmp_path_factory):
+    """A 4-minute synthetic corpus (seed 0): sessions synth_000/001 hold the examples, synth_002 is tune."""
+    from torchgesture.datasets.synthetic import make_corpus
+
+    out = tmp_path_factory.mktemp("retrieval") / "corpus"
+    make_corpus(out, minutes=4, seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def fitted(corpus):
+    """Retrievers for nod and shake with the default settings, thresholds cross-validated on the tune session."""
+    truth = read_csv(corpus / "truth.csv")
+    out = {}
+    for label in ("nod", "shake"):
+        r = GestureRetriever.default().fit(corpus, corpus / "examples.csv", label, "head")
+        r.fit_threshold(truth, sessions=["synth_002"])
+        out[label] = r
+    return out
+
+
+def held_out_f(retriever, corpus, contrast=False, threshold=None):
+    """F over every session, leaving out the example spans themselves (and detections on them)."""
+    truth, examples = read_csv(corpus / "truth.csv"), read_csv(corpus / "examples.csv")
+    label = retriever.label_
+    used = [e for e in examples if e.label == label]
+    det = retriever.retrieve(threshold=threshold, contrast=contrast)
+    det = [d for d in det if not any(d.overlaps(e) for e in used)]
+    held = [t for t in truth if t.label == label and t not in used]
+    return det, held, precision_recall_f(det, held)
+
+
+def chance_f(det, held, durations, draws=20):
+    """F of as many random spans of the same durations, placed uniformly over the sessions."""
+    rng = np.random.default_rng(0)
+    names = sorted(durations)
+    fs = []
+    for _ in range(draws):
+        spans = []
+        for d in det:
+            n = names[rng.integers(len(names))]
+            a = rng.uniform(0, durations[n] - d.duration)
+            spans.append(Span(a, a + d.duration, d.label, n))
+        fs.append(precision_recall_f(spans, held).f)
+    return float(np.mean(fs))
+
+
+# ------------------------------------------------------------------------------- suppression
+
+
+def test_greedy_nms_keeps_the_best_of_overlaps():
+    starts, ends = np.array([0, 3, 5, 9, 2]), np.array([3, 8, 9, 12, 4])
+    kept = greedy_nms(starts, ends, np.array([0.5, 0.9, 0.7, 0.1, 0.95]))
+    assert kept.tolist() == [2, 3, 4]  # [2, 4) beats [3, 8) and [0, 3); [5, 9) and [9, 12) are free
+    assert greedy_nms(np.array([], dtype=int), np.array([], dtype=int), np.array([])).size == 0
+    # groups compete separately
+    assert greedy_nms(np.array([0, 0]), np.array([5, 5]), np.array([1.0, 2.0]), np.array([0, 1])).tolist() == [0, 1]
+    with pytest.raises(ValueError, match="start < end"):
+        greedy_nms(np.array([3]), np.array([3]), np.array([1.0]))
+    with pytest.raises(ValueError, match="must be"):
+        greedy_nms(np.array([0, 1]), np.array([3]), np.array([1.0]))
+
+
+intervals = st.lists(st.tuples(st.integers(0, 60), st.integers(1, 12), st.integers(0, 20), st.integers(0, 2)),
+                     min_size=1, max_size=40)
+
+
+@settings(max_examples=50, deadline=None)
+@given(intervals, st.integers(0, 20))
+def test_greedy_nms_never_overlaps_and_commutes_with_threshold(items, t):
+    s = np.array([a for a, _, _, _ in items])
+    e = s + np.array([l for _, l, _, _ in items])
+    sc = np.array([float(v) for _, _, v, _ in items])
+    g = np.array([k for _, _, _, k in items])
+    kept = greedy_nms(s, e, sc, g)
+    for i in kept:
+        for j in kept:
+            if i < j and g[i] == g[j]:
+                assert e[i] <= s[j] or e[j] <= s[i]
+    # every suppressed interval overlaps a kept one of its group that scores at least as much
+    for i in set(range(len(s))) - set(kept.tolist()):
+        assert any(g[j] == g[i] and s[j] < e[i] and s[i] < e[j] and sc[j] >= sc[i] for j in kept)
+    above = np.flatnonzero(sc >= t)
+    sub = above[greedy_nms(s[above], e[above], sc[above], g[above])]
+    assert sorted(sub.tolist()) == sorted(i for i in kept.tolist() if sc[i] >= t)
+
+
+def _toy_scores(contrast=None):
+    """A hand-made SessionScores: 40 reduced frames, original frame = 2 × reduced, 10 fps."""
+    idx = torch.arange(0, 80, 2)
+    red = Reduction(torch.zeros(40, 1), idx, torch.zeros(80, dtype=torch.long), torch.zeros(1, 1), 80)
+    seg = multiscale_segments(40, [5], start_step=5, n_scales=2)
+    S, L = seg.mask.shape
+    score = torch.full((S, L), 0.1, dtype=torch.float64)
+    score[1, :] = 0.9  # the segments of the second start point
+    score[4, 0] = 0.8  # a disjoint one, starting where the best ends
+    return SessionScores("toy", "nod", 10.0, red, seg, seg.mask.clone(), score, contrast or {})
+
+
+def test_candidate_spans_map_to_seconds_and_never_overlap():
+    sc = _toy_scores()
+    cands = candidate_spans(sc)
+    assert all(a.end <= b.start for a, b in zip(cands, cands[1:]))
+    best = max(cands, key=lambda c: c.score)
+    lo, length = int(sc.segmentation.starts[1]), int(sc.segmentation.lengths[0])
+    # reduced [lo, lo + l) → original [2 lo, 2 (lo + l)) → seconds at 10 fps; the shortest wins the tie
+    assert (best.start, best.end, best.score) == (2 * lo / 10.0, 2 * (lo + length) / 10.0, 0.9)
+    assert {c.label for c in cands} == {"nod"} and {c.session for c in cands} == {"toy"}
+    assert len(candidate_spans(sc, per_window=False)) >= 1
+    assert apply_threshold(cands, 0.5) == [c for c in cands if c.score >= 0.5] and len(apply_threshold(cands, 0.5)) == 2
+
+
+def test_candidate_spans_contrast_and_peer_scores():
+    sc = _toy_scores()
+    other = torch.zeros_like(sc.score)
+    other[1, :] = 0.95  # another gesture explains the best segments better
+    with_contrast = _toy_scores({"shake": other})
+    off, on = candidate_spans(with_contrast, contrast=False), candidate_spans(with_contrast, contrast=True)
+    assert max(c.score for c in off) == 0.9 and max(c.score for c in on) < 0.9
+    assert with_contrast.eligible(True).sum() < with_contrast.eligible(False).sum()
+    # a peer scorer plugs its own (S, L) matrix into the same suppression
+    peer = torch.where(sc.passed, -sc.score, torch.nan)
+    assert max(c.score for c in candidate_spans(sc, score=peer)) == -0.1
+    with pytest.raises(ValueError, match="score must be"):
+        candidate_spans(sc, score=torch.zeros(2, 2))
+
+
+# ------------------------------------------------------------------------------- threshold
+
+
+def test_best_threshold_midpoint_ties_and_edges():
+    c = [Span(0, 1, "nod", "a", 0.9), Span(2, 3, "nod", "a", 0.5), Span(4, 5, "nod", "a", 0.7)]
+    t, prf = best_threshold(c, [Span(0, 1, "nod", "a")])
+    assert t == pytest.approx(0.8) and prf.f == 1.0  # halfway between 0.9 and 0.7
+    t, _ = best_threshold(c, [Span(0, 1, "nod", "a"), Span(2, 3, "nod", "a"), Span(4, 5, "nod", "a")])
+    assert t == 0.5  # keep everything: at the lowest score
+    assert best_threshold([], [Span(0, 1, "nod", "a")])[0] == math.inf
+    t, prf = best_threshold(c, [])  # nothing to find: keep nothing
+    assert t > 0.9 and prf.n_detections == 0
+
+
+def test_fit_threshold_folds_by_session():
+    names = [f"s{i}" for i in range(4)]
+    cands, truth = [], []
+    for k, n in enumerate(names):  # true spans score 0.6 + k/10, false ones 0.3 + k/10
+        for j in range(6):
+            true = j % 2 == 0
+            cands.append(Span(j * 2, j * 2 + 1, "nod", n, (0.6 if true else 0.3) + k / 10))
+            if true:
+                truth.append(Span(j * 2, j * 2 + 1, "nod", n))
+    fit = fit_threshold(cands, truth, {n: 20.0 for n in names})
+    assert fit.method == "sessions" and len(fit.folds) == 3
+    assert [f.test for f in fit.folds] == ["s0, s3", "s1", "s2"]
+    assert fit.threshold == pytest.approx(np.mean([f.threshold for f in fit.folds]))
+    for f in fit.folds:  # the reported test PRF is the fold threshold applied to the test fold
+        test_sessions = f.test.split(", ")
+        expect = precision_recall_f(apply_threshold(cands, f.threshold), truth, sessions=test_sessions)
+        assert f.test_prf == expect
+    assert fit.test.n_truth == len(truth)
+    assert "3-fold CV by sessions" in fit.describe()
+
+
+def test_fit_threshold_thirds_with_few_sessions():
+    cands = [Span(t, t + 1, "nod", "a", 0.9 if t % 4 == 0 else 0.3) for t in range(0, 60, 2)]
+    truth = [Span(t, t + 1, "nod", "a") for t in range(0, 60, 4)]
+    fit = fit_threshold(cands, truth, {"a": 60.0})
+    assert fit.method == "thirds" and fit.test.f == 1.0 and 0.3 < fit.threshold < 0.9
+    assert fit.test.n_truth == len(truth)  # every truth in exactly one third
+    with pytest.raises(ValueError, match="at least one"):
+        fit_threshold(cands, truth, {})
+    with pytest.raises(ValueError, match="n_folds"):
+        fit_threshold(cands, truth, {"a": 60.0}, n_folds=1)
+
+
+# ------------------------------------------------------------------------------- synthetic corpus
+
+
+def test_fit_state(fitted, corpus):
+    r = fitted["nod"]
+    assert isinstance(r, torch.nn.Module)
+    assert len(r.examples_) == 8 and r.example_frames_.shape[0] == 8 and r.example_frames_.shape[2] == 3
+    assert r.example_frames_.shape[1] == int(r.example_lengths_.max())
+    assert r.sigma_ > 0 and r.sigma_ != 1.0  # the median rule replaced the placeholder
+    assert r.loo_scores_.shape == (8,) and ((r.loo_scores_ >= 0) & (r.loo_scores_ <= 1)).all()
+    assert r.default_threshold_ == pytest.approx(0.95 * float(torch.quantile(r.loo_scores_, 0.1)))
+    assert r.contrast_labels_ == ("shake",)  # hand gestures are another region
+    assert 0.1 < r.kept_fraction() < 0.5
+    assert r.score_session("synth_002") is r.score_session("synth_002")  # cached
+
+
+def test_threshold_cv_on_one_tune_session(fitted):
+    fit = fitted["nod"].threshold_fit_
+    assert fit.method == "thirds" and len(fit.folds) == 3
+    assert fitted["nod"].decision_threshold == fit.threshold
+    assert "CV by thirds" in fitted["nod"].threshold_source
+
+
+@pytest.mark.parametrize("label, floor, margin", [("nod", 0.42, 0.05), ("shake", 0.45, 0.15)])
+def test_retrieval_beats_chance(fitted, corpus, label, floor, margin):
+    r = fitted[label]
+    det, held, prf = held_out_f(r, corpus)
+    durations = {n: r.score_session(n).duration for n in r.corpus_.names}
+    chance = chance_f(det, held, durations)
+    assert prf.f >= floor and prf.f >= chance + margin, (prf, chance)
+    for d in det:  # spans in seconds of the original stream, non-overlapping, above the threshold
+        assert 0 <= d.start < d.end <= durations[d.session] + 1e-9 and d.score >= r.decision_threshold
+    by_session = {}
+    for d in det:
+        by_session.setdefault(d.session, []).append(d)
+    assert all(a.end <= b.start for ds in by_session.values() for a, b in zip(ds, ds[1:]))
+
+
+def test_contrast_on_and_off(fitted, corpus):
+    r = fitted["shake"]
+    _, _, off = held_out_f(r, corpus, contrast=False)
+    _, _, on = held_out_f(r, corpus, contrast=True)
+    sc = r.score_session("synth_002", contrast=True)
+    assert set(sc.contrast) == {"nod"} and sc.contrast["nod"].shape == sc.score.shape
+    assert (sc.eligible(True) <= sc.eligible(False)).all() and sc.eligible(True).sum() < sc.eligible(False).sum()
+    assert on.f > 0.3 and off.f > 0.3
+
+
+def test_paper_sigma_and_detrending(corpus):
+    r = GestureRetriever.default(sigma=0.1).fit(corpus, corpus / "examples.csv", "shake", "head")
+    assert r.sigma_ == 0.1 and r.loo_scores_.max() < 0.5  # 0.1 is a narrow kernel on z-scores
+    # on the synthetic corpus the head drifts slowly; removing a 1 s moving average makes nods easy
+    d = GestureRetriever.default(detrend_s=1.0).fit(corpus, corpus / "examples.csv", "nod", "head")
+    d.fit_threshold(corpus / "truth.csv", sessions=["synth_002"])
+    assert held_out_f(d, corpus)[2].f >= 0.7
+
+
+def test_loo_scores_need_two_examples():
+    from torchgesture.dtak import MultiScaleDTAK
+
+    with pytest.raises(ValueError, match="two examples"):
+        loo_scores(torch.zeros(1, 3, 2), torch.tensor([3]), MultiScaleDTAK(sigma=1.0))
+    x = torch.randn(3, 5, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    s = loo_scores(torch.cat([x, x[:1]]), torch.tensor([5, 5, 5, 5]), MultiScaleDTAK(sigma=1.0))
+    assert s.shape == (4,) and s[0] == s[3]
+
+
+# ------------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture()
+def tiny(tmp_path):
+    """One head-only session of 20 s (nods at 0, 5, 10, 15 s) and an examples file."""
+    g = torch.Generator().manual_seed(1)
+    t = torch.arange(600) / 30.0
+    pitch = 10 * torch.sin(2 * math.pi * t).abs() * ((t % 5) < 1) + 0.2 * torch.randn(600, generator=g)
+    write_npz(tmp_path / "s1.npz", {"head": torch.stack([torch.zeros(600), pitch, torch.zeros(600)], 1)}, 30.0)
+    write_csv(tmp_path / "ex.csv", [Span(0, 1, "nod", "s1"), Span(5, 6, "nod", "s1"), Span(10, 11, "shake", "s1")])
+    return tmp_path
+
+
+def test_errors(tiny):
+    r = GestureRetriever.default()
+    with pytest.raises(FormatError, match=r"ex.csv: no examples labelled 'wave' \(labels present: nod, shake\)"):
+        r.fit(tiny, tiny / "ex.csv", "wave", "head")
+    with pytest.raises(ValueError, match="unknown region"):
+        r.fit(tiny, tiny / "ex.csv", "nod", "legs")
+    with pytest.raises(FormatError, match="no session has a 'hands' region"):
+        r.fit(tiny, tiny / "ex.csv", "nod", "hands")
+    write_npz(tiny / "s2.npz", {"head": torch.zeros(90, 3), "hands": torch.randn(90, 12)}, 30.0)
+    with pytest.raises(FormatError, match="session 's1' has no 'hands' region"):
+        r.fit(tiny, tiny / "ex.csv", "nod", "hands")
+    (tiny / "s2.npz").unlink()
+    with pytest.raises(FormatError, match="only one example"):
+        r.fit(tiny, tiny / "ex.csv", "shake", "head")
+    with pytest.raises(FormatError, match=r"session\(s\) s9 not in corpus"):
+        r.fit(tiny, [Span(0, 1, "nod", "s1"), Span(0, 1, "nod", "s9")], "nod", "head")
+    with pytest.raises(FormatError, match="ends after the session"):
+        r.fit(tiny, [Span(0, 1, "nod", "s1"), Span(15, 25, "nod", "s1")], "nod", "head")
+    with pytest.raises(RuntimeError, match="not fitted"):
+        GestureRetriever.default().retrieve()
+    r.fit(tiny, tiny / "ex.csv", "nod", "head")
+    with pytest.raises(KeyError, match="no session 'nope'"):
+        r.score_session("nope")
+    with pytest.raises(FormatError, match=r"annotated session\(s\) s7 not in corpus"):
+        r.fit_threshold([Span(0, 1, "nod", "s7")])
+    with pytest.raises(ValueError, match="detrend_s"):
+        GestureRetriever.default(detrend_s=0)
+    with pytest.raises(ValueError, match="default_quantile"):
+        GestureRetriever.default(default_quantile=2)
+    with pytest.raises(ValueError, match="sigma_rule must be"):
+        GestureRetriever.default(sigma="widest")
+
+
+def test_forward_is_retrieve(tiny):
+    r = GestureRetriever.default().fit(tiny, tiny / "ex.csv", "nod", "head")
+    det = r("s1")
+    assert det == r.retrieve(["s1"]) and len(det) >= 3  # the nods at 0, 5, 10, 15 s
+    assert all(d.label == "nod" and d.session == "s1" for d in det)
+
+
+# ------------------------------------------------------------------------------- real data
+
+
+def test_bandai_waves(bandai2, tmp_path):
+    """Right-hand waves among left-hand and two-hand waves of real mocap (joined clips)."""
+    from torchgesture.datasets.bandai import bandai_clips, join_clips
+    from torchgesture.io.bvh import read_bvh
+
+    clips = bandai_clips(bandai2.parents[1])
+    kinds = {k: [c for c in clips if c.content == k] for k in ("wave-right-hand", "wave-left-hand", "wave-both-hands")}
+    assert all(len(v) >= 6 for v in kinds.values())
+
+    def stream(name, group):
+        parts = [{k: read_bvh(c.path).region(k) for k in ("head", "hands")} for c in group]
+        regions, spans = join_clips(parts, 30.0)
+        write_npz(tmp_path / f"{name}.npz", regions, 30.0)
+        return [Span(a, b, "wave_right" if c.content == "wave-right-hand" else "other", name)
+                for c, (a, b) in zip(group, spans)]
+
+    examples = stream("ex", kinds["wave-right-hand"][:4] + kinds["wave-left-hand"][:1])
+    mixed = [kinds["wave-right-hand"][4], kinds["wave-left-hand"][1], kinds["wave-both-hands"][0],
+             kinds["wave-right-hand"][5], kinds["wave-left-hand"][2], kinds["wave-both-hands"][1]]
+    truth = stream("search", mixed)
+    examples = [e for e in examples if e.label == "wave_right"]
+    r = GestureRetriever.default().fit(tmp_path, examples, "wave_right", "hands")
+    prf = precision_recall_f(r.retrieve(["search"]), truth, "wave_right")
+    assert prf.recall == 1.0 and prf.precision >= 0.5, prf

@@ -1,0 +1,115 @@
+"""Find a target gesture in a corpus from a few examples (the paper's two-step detector).
+
+Examples (and annotations) are CSV files with columns session,start,end,label in seconds;
+sessions are motion files of CORPUS (NAME.bvh / NAME.npz). Only rows labelled --gesture are the
+examples; rows of other gestures of the same region are the contrast set (--contrast). With
+--tune, the decision threshold is cross-validated (3 folds by session, or by thirds of time when
+fewer than three sessions are annotated) on the sessions that ANNOTATIONS.csv names; without it,
+it comes from the examples alone. Detections are written as CSV session,start,end,label,score
+(seconds of the original stream), and optionally as ELAN / ANVIL files, one per session.
+
+  torchgesture retrieve corpus/ --examples corpus/examples.csv --gesture nod --region head \\
+      --tune corpus/truth.csv --out nod.csv
+"""
+from __future__ import annotations
+
+import argparse
+
+NAME = "retrieve"
+HELP = "retrieve a gesture from a few examples: reduction, multi-scale windows, one-class SVM, DTAK"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("corpus", help="corpus directory (NAME.bvh / NAME.npz sessions)")
+    parser.add_argument("--examples", required=True, metavar="EXAMPLES.csv",
+                        help="example spans: session,start,end,label (seconds)")
+    parser.add_argument("--gesture", required=True, metavar="LABEL", help="the target label in EXAMPLES.csv")
+    parser.add_argument("--region", required=True, choices=("head", "hands"), help="body region of the gesture")
+    parser.add_argument("--tune", metavar="ANNOTATIONS.csv",
+                        help="fully annotated sessions for the threshold cross-validation")
+    parser.add_argument("--threshold", type=float, help="fixed decision threshold (overrides --tune)")
+    parser.add_argument("--sessions", metavar="NAME,...", help="sessions to search (default: every session)")
+    parser.add_argument("--out", required=True, metavar="DETECTIONS.csv", help="output CSV")
+    parser.add_argument("--elan", metavar="DIR", help="also write DIR/NAME.eaf per session")
+    parser.add_argument("--anvil", metavar="DIR", help="also write DIR/NAME.anvil per session")
+    parser.add_argument("--sigma", default=None, metavar="SIGMA|RULE",
+                        help="DTAK kernel width on z-normalised angles (the paper: 0.1), or a rule computing it "
+                             "from the examples: median (default), zhou, mean, nn")
+    parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
+                        help="subtract a moving average of this many seconds from the angles first")
+    parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
+                        help="reject segments closer to another gesture's examples (default: off)")
+    parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _sigma(text: str | None):
+    """``--sigma``: a positive number or a rule name."""
+    from ..errors import FormatError
+    from ..retrieval import DEFAULT_SIGMA_RULE, SIGMA_RULES
+
+    if text is None:
+        return DEFAULT_SIGMA_RULE
+    if text in SIGMA_RULES:
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not value > 0:
+        raise FormatError("--sigma", f"expected a positive number or one of {', '.join(SIGMA_RULES)}, got {text!r}")
+    return value
+
+
+def run(args) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from ..errors import FormatError
+    from ..evaluate import write_detections
+    from ..io import Corpus
+    from ..io.annotations import read_csv
+    from ..retrieval import GestureRetriever, apply_threshold
+
+    t0 = time.perf_counter()
+    corpus = Corpus(args.corpus, profile=args.profile)
+    if len(corpus) == 0:
+        raise FormatError(corpus.root, "no sessions (no .bvh or .npz files)")
+    sessions = corpus.names
+    if args.sessions:
+        sessions = [s.strip() for s in args.sessions.split(",") if s.strip()]
+        missing = [s for s in sessions if s not in corpus]
+        if missing:
+            raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
+                              f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
+    options = {"threshold": args.threshold, "detrend_s": args.detrend}
+    if args.contrast is not None:
+        options["contrast"] = args.contrast
+    if args.detrend is not None and not args.detrend > 0:
+        raise FormatError("--detrend", f"expected a positive number of seconds, got {args.detrend}")
+    retriever = GestureRetriever.default(sigma=_sigma(args.sigma), **options)
+    retriever.fit(corpus, args.examples, args.gesture, args.region, progress=not args.quiet)
+    tune = None
+    if args.tune and args.threshold is None:
+        tune = read_csv(args.tune)
+    # score every session once (the searched and the annotated ones), under one progress bar
+    todo = sessions + sorted({s.session for s in tune or ()} - set(sessions))
+    for name in tqdm(todo, desc=f"scoring {args.gesture}", unit="session", disable=args.quiet):
+        if name in corpus:  # an unknown annotated session is reported by fit_threshold
+            retriever.score_session(name)
+    if tune is not None:
+        retriever.fit_threshold(args.tune)  # the path, so errors name the file
+    threshold = retriever.decision_threshold
+    detections = [d for name in sessions for d in apply_threshold(retriever.candidates(name), threshold)]
+    write_detections(args.out, detections, format="csv")
+    for directory, fmt in ((args.elan, "eaf"), (args.anvil, "anvil")):
+        if directory:
+            write_detections(directory, detections, format=fmt)
+    minutes = sum(retriever.score_session(n).duration for n in sessions) / 60
+    kept = retriever.kept_fraction(sessions)
+    print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
+          f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
+          f"contrast {'on' if retriever.contrast and retriever.contrast_labels_ else 'off'}; "
+          f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s; wrote {args.out}")
+    return 0

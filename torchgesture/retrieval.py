@@ -1,0 +1,819 @@
+"""The paper's two-step gesture detector (Sections 4 and 5), composed from its parts.
+
+:class:`GestureRetriever` holds the four stages as objects passed in, not hidden — a
+:class:`~torchgesture.reduce.TemporalReducer`, a :class:`~torchgesture.segment.MultiScaleSegmenter`,
+a :class:`~torchgesture.prefilter.OneClassPrefilter` and a
+:class:`~torchgesture.dtak.MultiScaleDTAK` aligner — plus the corpus-wide
+:class:`~torchgesture.features.ZNorm`. For one target gesture it
+
+1. z-normalises the region's angles over every session of the corpus;
+2. reduces each session's stream (LBG-VQ + run collapse); an example is the run of its session's
+   reduced frames inside the example span, so examples and streams share one reduction;
+3. builds the multi-scale segments from the reduced example lengths;
+4. discards the segments the one-class SVMs (fitted on the examples' per-dimension stds) reject;
+5. scores the survivors with the median DTAK similarity over the examples (one
+   :func:`~torchgesture.dtak.multiscale_dtak` call per session over the starts with a survivor);
+6. keeps, inside each window, the best-scoring of every set of overlapping segments (greedy
+   non-maximum suppression), and merges the windows by the same suppression over the union;
+7. keeps the segments scoring at least the threshold (fitted by 3-fold cross-validation on
+   annotated sessions, :func:`fit_threshold`, or derived from the examples alone).
+
+With ``contrast=True`` a segment more similar (median DTAK) to the examples of another gesture of
+the same region than to the target's is not a detection. Detections are
+:class:`~torchgesture.io.Span` s in seconds of the original stream, with the median score.
+
+The per-session scores are a plain :class:`SessionScores` (the ``(S, L)`` median-score matrix, the
+prefilter mask and the index map), and :func:`candidate_spans` turns any such matrix into spans with
+the same suppression, so another scorer can plug in its own scores under the same protocol.
+The choices are written out in ``docs/retrieval.md``.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import FormatError
+from .evaluate import PRF, pr_curve, precision_recall_f
+from .features import ZNorm
+from .io.session import REGION_DIMS, Corpus, Session
+from .io.spans import Span
+from .reduce import Reduction, TemporalReducer, original_span, reduce_span
+from .segment import MultiScaleSegmenter, Segmentation
+
+__all__ = [
+    "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "SessionScores", "FoldResult",
+    "ThresholdFit",
+    "greedy_nms", "candidate_spans", "apply_threshold", "best_threshold", "fit_threshold",
+    "loo_scores", "examples_threshold", "GestureRetriever",
+]
+
+#: Region of each of the paper's gestures (other labels: any region, see ``contrast_labels``).
+GESTURE_REGION = {"shake": "head", "nod": "head", "so_what": "hands", "to_fro": "hands", "regress": "hands"}
+#: The paper's kernel width on z-normalised angles (Section 4.3).
+PAPER_SIGMA = 0.1
+#: The default kernel-width rule: the median distance between the target's example frames
+#: (:func:`~torchgesture.dtak.adaptive_sigma`); it beat the paper's 0.1 on synthetic and real data.
+DEFAULT_SIGMA_RULE = "median"
+#: The rules :func:`~torchgesture.dtak.adaptive_sigma` knows.
+SIGMA_RULES = ("median", "zhou", "mean", "nn")
+
+
+def _median(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """The median (mean of the two middle values for an even count), NaN-free inputs."""
+    n = x.shape[dim]
+    s = x.sort(dim).values
+    lo = s.narrow(dim, (n - 1) // 2, 1)
+    hi = s.narrow(dim, n // 2, 1)
+    return ((lo + hi) / 2).squeeze(dim)
+
+
+# --------------------------------------------------------------------------------------------
+# scores of one session and the decision
+
+
+@dataclasses.dataclass
+class SessionScores:
+    """Everything the decision needs about one session, in reduced frames.
+
+    Attributes:
+        session: the session name.
+        label: the target gesture.
+        fps: frame rate of the original stream.
+        reduction: the session's :class:`~torchgesture.reduce.Reduction` (index map to original
+            frames, kept fraction).
+        segmentation: the candidate segments (``starts (S,)``, ``lengths (L,)``, windows).
+        passed: ``(S, L)`` bool, candidate segments the prefilter accepts.
+        score: ``(S, L)`` float64 median DTAK against the target's examples; NaN where not passed.
+        contrast: ``{gesture: (S, L) float64}`` median DTAK against each other gesture's examples
+            (NaN where not passed); empty without contrast examples.
+    """
+
+    session: str
+    label: str
+    fps: float
+    reduction: Reduction
+    segmentation: Segmentation
+    passed: torch.Tensor
+    score: torch.Tensor
+    contrast: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return self.reduction.n_frames
+
+    @property
+    def duration(self) -> float:
+        return self.n_frames / self.fps
+
+    @property
+    def kept_fraction(self) -> float:
+        return self.reduction.kept_fraction
+
+    def eligible(self, contrast: bool = True) -> torch.Tensor:
+        """``(S, L)`` bool: passed, scored, and (with ``contrast``) not closer to another gesture,
+        i.e. no other gesture's median DTAK exceeds the target's."""
+        ok = self.passed & torch.isfinite(self.score)
+        if contrast:
+            for other in self.contrast.values():
+                ok &= ~(other > self.score)
+        return ok
+
+    def seconds(self, start_index: torch.Tensor, length_index: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Original-stream seconds ``[start, end)`` of segments given by (start, length) indices."""
+        lo = self.segmentation.starts[start_index]
+        hi = lo + self.segmentation.lengths[length_index]
+        a, b = original_span(self.reduction, lo, hi)
+        return a.double().numpy() / self.fps, b.double().numpy() / self.fps
+
+
+def greedy_nms(starts: np.ndarray, ends: np.ndarray, scores: np.ndarray,
+               groups: np.ndarray | None = None) -> np.ndarray:
+    """Greedy non-maximum suppression of integer intervals ``[start, end)``.
+
+    In descending score order (ties: earlier start, then shorter), an interval is kept unless it
+    overlaps (shares a frame with) one already kept *in its group*. Returns the kept indices,
+    sorted. Thresholding commutes with it: the intervals kept among those scoring ``>= t`` are the
+    kept intervals scoring ``>= t``.
+
+    >>> greedy_nms(np.array([0, 3, 5, 9]), np.array([3, 8, 9, 12]), np.array([0.5, 0.9, 0.7, 0.1])).tolist()
+    [0, 1, 3]
+    >>> greedy_nms(np.array([0, 3]), np.array([4, 8]), np.array([0.5, 0.9]), groups=np.array([0, 1])).tolist()
+    [0, 1]
+    """
+    starts, ends = np.asarray(starts, dtype=np.int64), np.asarray(ends, dtype=np.int64)
+    scores = np.asarray(scores, dtype=np.float64)
+    if not starts.shape == ends.shape == scores.shape or starts.ndim != 1:
+        raise ValueError(f"starts, ends and scores must be (N,), got {starts.shape}, {ends.shape}, {scores.shape}")
+    if len(starts) == 0:
+        return np.zeros(0, dtype=np.int64)
+    if (ends <= starts).any() or starts.min() < 0:
+        raise ValueError("intervals must satisfy 0 <= start < end")
+    groups = np.zeros(len(starts), dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
+    order = np.lexsort((ends, starts, -scores, groups))
+    keep = np.zeros(len(starts), dtype=bool)
+    occupied = np.zeros(int(ends.max()), dtype=bool)
+    current = None
+    touched: list[tuple[int, int]] = []
+    for i in order.tolist():
+        g = groups[i]
+        if g != current:  # a new group: free the frames the previous one occupied
+            for a, b in touched:
+                occupied[a:b] = False
+            touched, current = [], g
+        a, b = starts[i], ends[i]
+        if not occupied[a:b].any():
+            keep[i] = True
+            occupied[a:b] = True
+            touched.append((a, b))
+    return np.flatnonzero(keep)
+
+
+def candidate_spans(scores: SessionScores, contrast: bool = True, score: torch.Tensor | None = None,
+                    per_window: bool = True) -> list[Span]:
+    """The non-overlapping candidate detections of one session, before the threshold.
+
+    Inside each window the overlapping eligible segments compete (greedy suppression by score,
+    :func:`greedy_nms`); the survivors of all windows then compete again over their union, so the
+    result never overlaps. Both steps commute with the threshold, so :func:`apply_threshold` on
+    the result equals suppressing only the segments above the threshold, and a threshold sweep
+    (cross-validation) needs the suppression once.
+
+    Args:
+        scores: the session's :class:`SessionScores`.
+        contrast: drop segments closer to another gesture's examples (when there are any).
+        score: an ``(S, L)`` score matrix to use instead of ``scores.score`` (higher = more
+            similar; NaN = not a candidate), for another scorer under the same protocol.
+        per_window: ``False`` skips the per-window step (one suppression over all segments).
+
+    Returns:
+        spans in seconds of the original stream, sorted by start, ``score`` = the segment score.
+    """
+    if score is not None:
+        if score.shape != scores.score.shape:
+            raise ValueError(f"score must be {tuple(scores.score.shape)}, got {tuple(score.shape)}")
+        scores = dataclasses.replace(scores, score=score.to(torch.float64))
+    ok = scores.eligible(contrast)
+    seg = scores.segmentation
+    value = scores.score
+    lengths = seg.lengths
+    if per_window:
+        member_ok = seg.window_mask() & ok[seg.members[:, 0]]
+        m, li = member_ok.nonzero(as_tuple=True)
+        si = seg.members[m, 0]
+        lo = seg.starts[si]
+        kept = greedy_nms(lo.numpy(), (lo + lengths[li]).numpy(), value[si, li].numpy(), seg.members[m, 1].numpy())
+        # a segment kept in several windows enters the union once
+        pairs = torch.unique(torch.stack([si[kept], li[kept]], 1), dim=0).reshape(-1, 2)
+        si, li = pairs[:, 0], pairs[:, 1]
+    else:
+        si, li = ok.nonzero(as_tuple=True)
+    lo = seg.starts[si]
+    kept = greedy_nms(lo.numpy(), (lo + lengths[li]).numpy(), value[si, li].numpy())
+    si, li = si[kept], li[kept]
+    t0, t1 = scores.seconds(si, li)
+    vals = value[si, li].tolist()
+    spans = [Span(float(a), float(b), scores.label, scores.session, float(v)) for a, b, v in zip(t0, t1, vals)]
+    return sorted(spans, key=lambda x: (x.start, x.end))
+
+
+def apply_threshold(candidates: Iterable[Span], threshold: float) -> list[Span]:
+    """The candidates scoring at least ``threshold``.
+
+    >>> apply_threshold([Span(0, 1, "nod", "a", 0.4), Span(2, 3, "nod", "a", 0.6)], 0.5)
+    [Span(start=2, end=3, label='nod', session='a', score=0.6)]
+    """
+    return [c for c in candidates if c.score is not None and c.score >= threshold]
+
+
+# --------------------------------------------------------------------------------------------
+# threshold
+
+
+def best_threshold(candidates: Sequence[Span], truth: Sequence[Span], rule: str = "overlap") -> tuple[float, PRF]:
+    """The threshold maximising F of ``candidates`` (scored spans) against ``truth``.
+
+    The F-maximising cut-off keeps the top-``k`` candidates; the threshold is placed halfway
+    between the ``k``-th score and the next lower one (at the ``k``-th score when it is the
+    lowest), so it generalises to unseen scores in between. Ties in F go to the highest
+    threshold (the fewest detections). With no candidate the threshold is ``+inf``; when keeping
+    nothing is best (no truth), it is just above the top score.
+
+    >>> c = [Span(0, 1, "nod", "a", 0.9), Span(2, 3, "nod", "a", 0.5), Span(4, 5, "nod", "a", 0.7)]
+    >>> t, prf = best_threshold(c, [Span(0, 1, "nod", "a"), Span(2, 3, "nod", "a")])
+    >>> t, round(prf.f, 2)
+    (0.5, 0.8)
+    """
+    thresholds, prfs = pr_curve(candidates, truth, rule)
+    f = np.array([p.f for p in prfs])
+    k = int(np.argmax(f))
+    if len(thresholds) == 1:
+        return math.inf, prfs[0]
+    if k == 0:
+        return float(np.nextafter(thresholds[1], np.inf)), prfs[0]
+    t = thresholds[k] if k + 1 == len(thresholds) else (thresholds[k] + thresholds[k + 1]) / 2
+    return float(t), prfs[k]
+
+
+@dataclasses.dataclass(frozen=True)
+class FoldResult:
+    """One cross-validation fold: the threshold fitted on the dev folds, evaluated on the test fold."""
+
+    fold: int
+    test: str
+    threshold: float
+    dev: PRF
+    test_prf: PRF
+
+
+@dataclasses.dataclass(frozen=True)
+class ThresholdFit:
+    """The cross-validated threshold: the mean of the fold thresholds (the paper).
+
+    ``method`` is ``"sessions"`` (folds of whole sessions) or ``"thirds"`` (contiguous thirds of
+    time of every session); ``test`` pools the counts of the test folds.
+    """
+
+    threshold: float
+    method: str
+    folds: tuple[FoldResult, ...]
+    test: PRF
+
+    def describe(self) -> str:
+        per = ", ".join(f"{f.test_prf.f:.2f}" for f in self.folds)
+        return f"{len(self.folds)}-fold CV by {self.method} (test F per fold {per}; pooled {self.test.f:.2f})"
+
+
+def _fold_of(span: Span, durations: Mapping[str, float], session_fold: Mapping[str, int] | None, n_folds: int) -> int:
+    if session_fold is not None:
+        return session_fold[span.session]
+    mid = (span.start + span.end) / 2
+    return min(int(n_folds * mid / durations[span.session]), n_folds - 1)
+
+
+def fit_threshold(candidates: Sequence[Span], truth: Sequence[Span], durations: Mapping[str, float],
+                  n_folds: int = 3, rule: str = "overlap") -> ThresholdFit:
+    """Cross-validate the decision threshold on fully annotated sessions (Section 4.3).
+
+    The annotated sessions (``durations``) form ``n_folds`` folds: whole sessions, dealt in name
+    order (session ``i`` → fold ``i mod n_folds``) when there are at least ``n_folds`` of them,
+    otherwise contiguous ``1/n_folds``-ths of time of every session (a span belongs to the part
+    holding its midpoint). For each fold the threshold maximising F on the other folds
+    (:func:`best_threshold`) is applied to it; the final threshold is the mean of the fold
+    thresholds.
+
+    Args:
+        candidates: the scored, suppressed candidates of the annotated sessions
+            (:func:`candidate_spans`); spans of other sessions are ignored.
+        truth: the annotated spans of the target gesture in those sessions.
+        durations: ``{session: seconds}`` of the annotated sessions.
+        n_folds: number of folds (3 in the paper).
+        rule: the matching rule of :func:`~torchgesture.evaluate.precision_recall_f`.
+
+    >>> cands = [Span(t, t + 1, "nod", "a", 0.9 if t % 4 == 0 else 0.3) for t in range(0, 60, 2)]
+    >>> truth = [Span(t, t + 1, "nod", "a") for t in range(0, 60, 4)]
+    >>> fit = fit_threshold(cands, truth, {"a": 60.0})
+    >>> fit.method, round(fit.threshold, 2), fit.test.f
+    ('thirds', 0.6, 1.0)
+    """
+    if n_folds < 2:
+        raise ValueError(f"n_folds must be at least 2, got {n_folds}")
+    if not durations:
+        raise ValueError("fit_threshold needs at least one annotated session")
+    names = sorted(durations)
+    session_fold = {name: i % n_folds for i, name in enumerate(names)} if len(names) >= n_folds else None
+    keep = set(names)
+    cand = [c for c in candidates if c.session in keep]
+    tru = [t for t in truth if t.session in keep]
+    cand_fold = np.array([_fold_of(c, durations, session_fold, n_folds) for c in cand], dtype=np.int64)
+    tru_fold = np.array([_fold_of(t, durations, session_fold, n_folds) for t in tru], dtype=np.int64)
+    folds = []
+    for k in range(n_folds):
+        dev_c = [c for c, f in zip(cand, cand_fold) if f != k]
+        dev_t = [t for t, f in zip(tru, tru_fold) if f != k]
+        test_c = [c for c, f in zip(cand, cand_fold) if f == k]
+        test_t = [t for t, f in zip(tru, tru_fold) if f == k]
+        t, dev = best_threshold(dev_c, dev_t, rule)
+        test = precision_recall_f(apply_threshold(test_c, t), test_t, rule=rule)
+        where = (", ".join(n for n in names if session_fold[n] == k) if session_fold is not None
+                 else f"third {k + 1} of {len(names)} session(s)" if n_folds == 3 else f"part {k + 1}/{n_folds}")
+        folds.append(FoldResult(k, where, t, dev, test))
+    finite = [f.threshold for f in folds if math.isfinite(f.threshold)]
+    threshold = float(np.mean(finite)) if finite else math.inf
+    return ThresholdFit(threshold, "sessions" if session_fold is not None else "thirds", tuple(folds),
+                        PRF.pooled(f.test_prf for f in folds))
+
+
+def loo_scores(examples: torch.Tensor, example_lengths: torch.Tensor, aligner: nn.Module) -> torch.Tensor:
+    """``(E,)`` leave-one-out score of each example: its median DTAK against the other examples.
+
+    This is the score a perfectly segmented instance of the gesture would get, so a low quantile
+    of it gives a threshold from the examples alone (:attr:`GestureRetriever.default_threshold_`).
+    """
+    E = examples.shape[0]
+    if E < 2:
+        raise ValueError("leave-one-out scores need at least two examples")
+    from .dtak import cdist_dtak
+
+    sim = cdist_dtak(examples, examples, aligner.sigma, example_lengths, example_lengths,
+                     backend=getattr(aligner, "backend", "auto")).double()
+    off = sim[~torch.eye(E, dtype=torch.bool)].reshape(E, E - 1)
+    return _median(off, -1)
+
+
+def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float = 0.95) -> float:
+    """A threshold from the examples alone: ``factor`` × the ``quantile`` quantile of their
+    leave-one-out scores (:func:`loo_scores`).
+
+    A found instance scores a little below the examples among themselves (its segment is cut on
+    the start/length grid), hence the factor; 0.1 and 0.95 measured best of the rules tried on
+    the synthetic and the Bandai-Namco corpora (``docs/retrieval.md``).
+
+    >>> examples_threshold(torch.tensor([0.5, 0.6, 0.7, 0.8]), quantile=0.0, factor=1.0)
+    0.5
+    """
+    return float(torch.quantile(loo.double(), quantile)) * factor
+
+
+# --------------------------------------------------------------------------------------------
+# the retriever
+
+
+def _detrend(x: torch.Tensor, window: int) -> torch.Tensor:
+    """``x (T, D)`` degrees minus its centred moving average over ``window`` frames (shrinking at
+    the ends), computed on the unwrapped angles so a ±180° crossing is not averaged through 0.
+
+    >>> _detrend(torch.tensor([[0.0], [1.0], [2.0], [3.0], [10.0]]), 3).squeeze(1)
+    tensor([-0.5000,  0.0000,  0.0000, -2.0000,  3.5000])
+    """
+    d = torch.remainder(torch.diff(x.double(), dim=0) + 180.0, 360.0) - 180.0
+    u = torch.cat([x[:1].double(), x[:1].double() + torch.cumsum(d, 0)])
+    c = torch.cat([u.new_zeros(1, u.shape[1]), torch.cumsum(u, 0)])
+    t = torch.arange(len(u))
+    lo, hi = (t - window // 2).clamp(min=0), (t + (window - 1) // 2 + 1).clamp(max=len(u))
+    mean = (c[hi] - c[lo]) / (hi - lo).unsqueeze(1)
+    return (u - mean).to(x.dtype)
+
+
+def _read_spans(spans, what: str) -> tuple[list[Span], str]:
+    """Spans given in memory or as a CSV file, and the name to use in error messages."""
+    from .io.annotations import read_csv
+
+    if isinstance(spans, (str, os.PathLike)):
+        return read_csv(spans), os.fspath(spans)
+    return list(spans), what
+
+
+def _pad(seqs: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Examples as ``(E, Lmax, D)`` float64 (DTAK scores at the paper's σ underflow float32) + lengths."""
+    lengths = torch.tensor([len(s) for s in seqs], dtype=torch.long)
+    out = torch.zeros(len(seqs), int(lengths.max()), seqs[0].shape[1], dtype=torch.float64)
+    for i, s in enumerate(seqs):
+        out[i, : len(s)] = s
+    return out, lengths
+
+
+class GestureRetriever(nn.Module):
+    """Find one target gesture in a corpus from a few examples (paper Sections 4–5).
+
+    Args:
+        reducer: the temporal reduction (:class:`~torchgesture.reduce.TemporalReducer`).
+        segmenter: the multi-scale windows (:class:`~torchgesture.segment.MultiScaleSegmenter`).
+        prefilter: an unfitted :class:`~torchgesture.prefilter.OneClassPrefilter` (cloned and
+            fitted on the examples' per-dimension stds by :meth:`fit`).
+        aligner: the DTAK scorer (:class:`~torchgesture.dtak.MultiScaleDTAK`, its ``sigma`` is
+            the kernel width on z-normalised angles).
+        normalizer: a :class:`~torchgesture.features.ZNorm`; one given fitted is used as is,
+            otherwise :meth:`fit` fits it on every session of the corpus that has the region.
+        threshold: a fixed decision threshold (overrides the fitted ones).
+        contrast: reject segments closer to another gesture of the region (when the examples hold
+            any).
+        contrast_labels: the other gestures to contrast with; ``None``: every other label of the
+            examples except those :data:`GESTURE_REGION` puts in another region.
+        default_quantile, default_factor: when neither ``threshold`` nor :meth:`fit_threshold`
+            set one, the threshold is ``default_factor`` × the ``default_quantile`` quantile of the
+            examples' leave-one-out scores (:func:`examples_threshold`).
+        sigma_rule: ``None`` keeps the aligner's ``sigma``; ``"zhou"``, ``"median"``, ``"mean"``
+            or ``"nn"`` derive it from the target's reduced example frames at :meth:`fit`
+            (:func:`~torchgesture.dtak.adaptive_sigma`, times ``sigma_factor``) for a copy of the
+            aligner, ``aligner_``.
+        detrend_s: subtract a centred moving average of this many seconds from the angles before
+            everything else (``None``: the paper's absolute angles; see ``docs/retrieval.md``).
+
+    Attributes (after :meth:`fit`):
+        label_, region_: the target gesture and its region.
+        examples_: the target's example spans; ``example_lengths_`` their reduced lengths.
+        contrast_labels_: the contrast gestures in use.
+        prefilter_: the fitted :class:`~torchgesture.prefilter.OneClassPrefilter`.
+        loo_scores_: ``(E,)`` leave-one-out scores of the examples (:func:`loo_scores`).
+        default_threshold_: the examples-only threshold.
+        aligner_, sigma_: the aligner in use and its kernel width.
+        threshold_fit_: the :class:`ThresholdFit` of :meth:`fit_threshold` (or ``None``).
+
+    Example (one session with a nod every 10 s; two of them are the examples)::
+
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchgesture.io.bvh import write_bvh
+        >>> d = Path(tempfile.mkdtemp()); g = torch.Generator().manual_seed(0)
+        >>> t = torch.arange(900) / 30.0
+        >>> nod = ((t % 10 > 2) & (t % 10 < 3)).float() * (2 * math.pi * (t % 10 - 2)).sin().abs() * 15
+        >>> head = torch.stack([torch.zeros(900), nod + 0.2 * torch.randn(900, generator=g), torch.zeros(900)], 1)
+        >>> _ = write_bvh(d / "s1.bvh", {"head": head}, 30.0)
+        >>> r = GestureRetriever.default().fit(d, [Span(2, 3, "nod", "s1"), Span(12, 13, "nod", "s1")], "nod", "head")
+        >>> [(round(s.start, 1), round(s.end, 1)) for s in r.retrieve()]
+        [(1.8, 3.0), (12.0, 13.0), (21.9, 23.0)]
+    """
+
+    def __init__(self, reducer: TemporalReducer, segmenter: MultiScaleSegmenter, prefilter, aligner: nn.Module,
+                 normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = False,
+                 contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
+                 default_factor: float = 0.95, sigma_rule: str | None = None, sigma_factor: float = 1.0,
+                 detrend_s: float | None = None):
+        super().__init__()
+        self.reducer = reducer
+        self.segmenter = segmenter
+        self.prefilter = prefilter
+        self.aligner = aligner
+        self.normalizer = normalizer if normalizer is not None else ZNorm()
+        # a normaliser given already fitted is kept; otherwise every fit() refits it on its corpus
+        self._fit_normalizer = self.normalizer.mean_.numel() == 0
+        self.threshold = threshold
+        self.contrast = contrast
+        self.contrast_labels = None if contrast_labels is None else tuple(contrast_labels)
+        if not 0.0 <= default_quantile <= 1.0:
+            raise ValueError(f"default_quantile must be in [0, 1], got {default_quantile}")
+        if not default_factor > 0:
+            raise ValueError(f"default_factor must be positive, got {default_factor}")
+        self.default_quantile, self.default_factor = default_quantile, default_factor
+        if sigma_rule is not None and sigma_rule not in SIGMA_RULES:
+            raise ValueError(f"sigma_rule must be None or one of {', '.join(SIGMA_RULES)}, got {sigma_rule!r}")
+        self.sigma_rule, self.sigma_factor = sigma_rule, sigma_factor
+        if detrend_s is not None and not detrend_s > 0:
+            raise ValueError(f"detrend_s must be a positive number of seconds or None, got {detrend_s}")
+        self.detrend_s = detrend_s
+        self.threshold_fit_: ThresholdFit | None = None
+        self._streams: dict[str, tuple[torch.Tensor, float]] = {}
+        self._reductions: dict[str, Reduction] = {}
+        self._scores: dict[str, SessionScores] = {}
+
+    @classmethod
+    def default(cls, sigma: float | str = DEFAULT_SIGMA_RULE, n_codes: int = 32, max_gap: int = 5, start_step: int = 5,
+                n_scales: int = 30, nu: float = 0.05, target_accuracy: float = 0.85, **options) -> "GestureRetriever":
+        """The paper's settings: 32 codewords, gaps of 5, starts every 5 frames, 31 lengths,
+        85 % prefilter accuracy. ``sigma`` is a fixed kernel width on z-normalised angles (the
+        paper's 0.1) or the name of an :func:`~torchgesture.dtak.adaptive_sigma` rule (default
+        ``"median"``, which measured best, see ``docs/retrieval.md``). ``options`` go to the
+        constructor.
+
+        >>> GestureRetriever.default(sigma=0.1).aligner.sigma, GestureRetriever.default().sigma_rule
+        (0.1, 'median')
+        """
+        from .dtak import MultiScaleDTAK
+        from .prefilter import OneClassPrefilter
+
+        if isinstance(sigma, str):
+            # the aligner's width is a placeholder, replaced at fit() by the rule's value
+            options.setdefault("sigma_rule", sigma)
+            sigma = 1.0
+        return cls(TemporalReducer(n_codes=n_codes, max_gap=max_gap),
+                   MultiScaleSegmenter(start_step=start_step, n_scales=n_scales),
+                   OneClassPrefilter(nu=nu, target_accuracy=target_accuracy),
+                   MultiScaleDTAK(sigma=sigma), **options)
+
+    # ------------------------------------------------------------------ data
+
+    def _features(self, session: Session) -> torch.Tensor:
+        """The region's ``(T, D)`` angles, minus their moving average when ``detrend_s`` is set."""
+        x = session.region(self.region_).to(torch.float32)
+        return x if self.detrend_s is None else _detrend(x, max(1, round(self.detrend_s * session.fps)))
+
+    def _region(self, name: str) -> tuple[torch.Tensor, float]:
+        """The session's z-normalised region ``(T, D)`` and fps (cached)."""
+        if name not in self._streams:
+            session = self._read(name)
+            self._streams[name] = (self.normalizer.transform(self._features(session)), session.fps)
+        return self._streams[name]
+
+    def _read(self, name: str) -> Session:
+        from .io import read_motion
+
+        if name not in self.corpus_:
+            raise KeyError(f"no session {name!r} in corpus {self.corpus_.root} (sessions: "
+                           f"{', '.join(self.corpus_.names[:10])}{', ...' if len(self.corpus_) > 10 else ''})")
+        # read the motion only: the corpus's annotation tiers are not needed here
+        session = read_motion(self.corpus_.path(name), profile=self.corpus_.profile)
+        session.name = name
+        return session
+
+    def reduction(self, name: str) -> Reduction:
+        """The session's temporal reduction (cached)."""
+        if name not in self._reductions:
+            self._reductions[name] = self.reducer(self._region(name)[0])
+        return self._reductions[name]
+
+    # ------------------------------------------------------------------ fit
+
+    def fit(self, corpus: Corpus | str | os.PathLike, examples: Sequence[Span] | str | os.PathLike, label: str,
+            region: str, progress: bool = False) -> "GestureRetriever":
+        """Prepare the search for ``label``: normaliser, reductions of the example sessions,
+        example sequences, prefilter, contrast sets and the examples-only threshold.
+
+        Args:
+            corpus: the corpus (or its directory).
+            examples: example spans (or a CSV ``session,start,end,label``, seconds), of the target
+                and possibly of other gestures (the contrast set).
+            label: the target gesture.
+            region: ``"head"`` or ``"hands"``.
+            progress: show a progress bar while normalising.
+
+        Raises:
+            ValueError / FormatError: an unknown region, no (or fewer than two) examples of the
+                label, an example session missing from the corpus or lacking the region, an
+                example outside its session or too short to keep a reduced frame.
+        """
+        from tqdm import tqdm
+
+        from .io.annotations import check_spans
+
+        if region not in REGION_DIMS:
+            raise ValueError(f"unknown region {region!r}; expected one of {', '.join(sorted(REGION_DIMS))}")
+        self.corpus_ = corpus if isinstance(corpus, Corpus) else Corpus(corpus)
+        spans, where = _read_spans(examples, "examples")
+        self.label_, self.region_ = label, region
+        self._streams.clear(), self._reductions.clear(), self._scores.clear()
+        self.threshold_fit_ = None
+        target = [s for s in spans if s.label == label]
+        if not target:
+            present = sorted({s.label for s in spans})
+            raise FormatError(where, f"no examples labelled {label!r} (labels present: {', '.join(present) or 'none'})")
+        if len(target) < 2:
+            raise FormatError(where, f"only one example labelled {label!r}; the prefilter and the threshold "
+                              "need at least two")
+        if self.contrast_labels is None:
+            others = sorted({s.label for s in spans} - {label})
+            self.contrast_labels_ = tuple(o for o in others if GESTURE_REGION.get(o, region) == region)
+        else:
+            self.contrast_labels_ = tuple(c for c in self.contrast_labels if c != label)
+        used = [s for s in spans if s.label == label or s.label in self.contrast_labels_]
+        missing = sorted({s.session for s in used} - set(self.corpus_.names))
+        if missing:
+            listed = ", ".join(self.corpus_.names[:10]) + (", ..." if len(self.corpus_) > 10 else "")
+            raise FormatError(where, f"example session(s) {', '.join(missing)} not in corpus {self.corpus_.root} "
+                              f"(sessions: {listed})")
+
+        if self._fit_normalizer:
+            data = []
+            for name in tqdm(self.corpus_.names, desc="normalising", unit="session", disable=not progress):
+                session = self._read(name)
+                if region in session.regions:
+                    data.append(self._features(session))
+            if not data:
+                raise FormatError(self.corpus_.root, f"no session has a {region!r} region")
+            self.normalizer.fit(data)
+        elif self.normalizer.mean_.numel() != REGION_DIMS[region]:
+            raise ValueError(f"the given normalizer has {self.normalizer.mean_.numel()} dimensions; the {region!r} "
+                             f"region has {REGION_DIMS[region]}")
+
+        def extract(group: list[Span]) -> list[torch.Tensor]:
+            out = []
+            for s in group:
+                x, fps = self._region(s.session)
+                check_spans([s], x.shape[0] / fps, f"{where} (session {s.session})", tolerance=0.5 / fps)
+                red = self.reduction(s.session)
+                a = min(max(round(s.start * fps), 0), x.shape[0])
+                b = min(max(round(s.end * fps), 0), x.shape[0])
+                lo, hi = reduce_span(red, a, b)
+                if hi - lo < 1:
+                    raise FormatError(where, f"example {s.label!r} {s.start:.3f}-{s.end:.3f} s of {s.session} keeps no "
+                                      "frame after the temporal reduction (too short)")
+                out.append(red.frames[lo:hi])
+            return out
+
+        self.examples_ = target
+        ex = extract(target)
+        self.example_frames_, self.example_lengths_ = _pad(ex)
+        self.contrast_frames_ = {}
+        for c in self.contrast_labels_:
+            group = [s for s in spans if s.label == c]
+            if group:
+                self.contrast_frames_[c] = _pad(extract(group))
+        self.contrast_labels_ = tuple(self.contrast_frames_)
+
+        from sklearn.base import clone
+
+        from .prefilter import Prefilter, segment_std
+
+        stds = torch.stack([segment_std(e, torch.tensor([0]), torch.tensor([len(e)]))[0, 0] for e in ex])
+        self.prefilter_ = clone(self.prefilter).fit(stds.double().numpy())
+        self._prefilter_module = (Prefilter.from_estimator(self.prefilter_)
+                                  if getattr(self.prefilter_, "kernel", "linear") == "linear" else None)
+        self.aligner_ = self.aligner
+        if self.sigma_rule is not None:
+            from .dtak import adaptive_sigma
+
+            self.aligner_ = copy.deepcopy(self.aligner)
+            try:
+                self.aligner_.sigma = adaptive_sigma(self.example_frames_, self.example_lengths_, rule=self.sigma_rule,
+                                                     factor=self.sigma_factor)
+            except ValueError as err:
+                raise FormatError(where, f"cannot derive sigma from the {label!r} examples ({region}): {err}") from None
+        self.sigma_ = float(self.aligner_.sigma)
+        self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
+
+        self.default_threshold_ = examples_threshold(self.loo_scores_, self.default_quantile, self.default_factor)
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "label_"):
+            raise RuntimeError("GestureRetriever is not fitted; call fit(corpus, examples, label, region) first")
+
+    # ------------------------------------------------------------------ scoring
+
+    def _passed(self, stream: torch.Tensor, seg: Segmentation) -> torch.Tensor:
+        from .prefilter import segment_std
+
+        if self._prefilter_module is not None:
+            ok = self._prefilter_module(stream, seg.starts, seg.lengths)
+        else:
+            stds = segment_std(stream, seg.starts, seg.lengths)
+            flat = stds.reshape(-1, stds.shape[-1])
+            finite = torch.isfinite(flat).all(1)
+            ok = torch.zeros(flat.shape[0], dtype=torch.bool)
+            if finite.any():
+                ok[finite] = torch.from_numpy(self.prefilter_.predict(flat[finite].double().numpy()) == 1)
+            ok = ok.reshape(stds.shape[:2])
+        return ok & seg.mask
+
+    def _median_dtak(self, stream, starts, lengths, frames, frame_lengths) -> torch.Tensor:
+        return _median(self.aligner_(stream, starts, lengths, frames, frame_lengths).double(), -1)
+
+    def score_session(self, name: str, contrast: bool | None = None) -> SessionScores:
+        """Reduce, segment, prefilter and score one session (cached per session).
+
+        DTAK runs once over every start point with at least one segment the prefilter passes
+        (all lengths at once, :func:`~torchgesture.dtak.multiscale_dtak`); the rest is masked.
+        The contrast gestures are scored too when ``contrast`` (default: the ``contrast``
+        setting) is on, and added to the cached scores when a later call asks for them.
+        """
+        self._check_fitted()
+        contrast = self.contrast if contrast is None else contrast
+        result = self._scores.get(name)
+        if result is None:
+            red = self.reduction(name)
+            seg = self.segmenter(len(red), self.example_lengths_)
+            passed = self._passed(red.frames.double(), seg)
+            score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
+            result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score)
+            self._scores[name] = result
+        if contrast:
+            for c, (f, n) in self.contrast_frames_.items():
+                if c not in result.contrast:
+                    result.contrast[c] = self._score_rows(result.reduction, result.segmentation, result.passed, f, n)
+        return result
+
+    def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor, frames: torch.Tensor,
+                    lengths: torch.Tensor) -> torch.Tensor:
+        """``(S, L)`` median DTAK against ``frames`` where ``passed``, NaN elsewhere."""
+        score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
+        rows = passed.any(1).nonzero().flatten()
+        if len(rows):
+            stream = red.frames.double()
+            # every start is scored for every length; a DTAK row depends only on the rows before
+            # it, so padding the end changes nothing for the segments that fit (the rest is masked)
+            stream = torch.cat([stream, stream[-1:].expand(int(seg.lengths[-1]), -1)])
+            med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths)
+            score[rows] = torch.where(passed[rows], med, torch.nan)
+        return score
+
+    def candidates(self, name: str, contrast: bool | None = None) -> list[Span]:
+        """The suppressed, scored candidates of one session before the threshold."""
+        contrast = self.contrast if contrast is None else contrast
+        return candidate_spans(self.score_session(name, contrast), contrast)
+
+    # ------------------------------------------------------------------ decision
+
+    @property
+    def decision_threshold(self) -> float:
+        """The threshold in use: ``threshold`` if given, else the cross-validated one, else the
+        examples-only default."""
+        self._check_fitted()
+        if self.threshold is not None:
+            return float(self.threshold)
+        if self.threshold_fit_ is not None:
+            return self.threshold_fit_.threshold
+        return self.default_threshold_
+
+    @property
+    def threshold_source(self) -> str:
+        """How :attr:`decision_threshold` was chosen, in words."""
+        if self.threshold is not None:
+            return "given"
+        if self.threshold_fit_ is not None:
+            return self.threshold_fit_.describe()
+        return (f"examples only: {self.default_factor:g} x the {self.default_quantile:g} quantile of "
+                f"{len(self.examples_)} leave-one-out scores")
+
+    def fit_threshold(self, truth: Sequence[Span] | str | os.PathLike, sessions: Iterable[str] | None = None,
+                      n_folds: int = 3, rule: str = "overlap", contrast: bool | None = None) -> ThresholdFit:
+        """Cross-validate the threshold on annotated sessions (:func:`fit_threshold`); sets
+        ``threshold_fit_``.
+
+        Args:
+            truth: the annotations (spans or a CSV); only the target label counts.
+            sessions: the fully annotated sessions; default: the sessions named in ``truth``.
+            n_folds, rule: see :func:`fit_threshold`.
+            contrast: override the retriever's ``contrast`` setting.
+        """
+        self._check_fitted()
+        spans, where = _read_spans(truth, "annotations")
+        names = sorted({s.session for s in spans} if sessions is None else set(sessions))
+        missing = [n for n in names if n not in self.corpus_]
+        if missing:
+            raise FormatError(where, f"annotated session(s) {', '.join(missing)} not in corpus {self.corpus_.root}")
+        if not names:
+            raise FormatError(where, "no annotated sessions")
+        cands = [c for n in names for c in self.candidates(n, contrast)]
+        durations = {n: self.score_session(n).duration for n in names}
+        target = [s for s in spans if s.label == self.label_ and s.session in durations]
+        self.threshold_fit_ = fit_threshold(cands, target, durations, n_folds, rule)
+        return self.threshold_fit_
+
+    def retrieve(self, sessions: Iterable[str] | None = None, threshold: float | None = None,
+                 contrast: bool | None = None, progress: bool = False) -> list[Span]:
+        """Detections of the target gesture in ``sessions`` (default: every session).
+
+        Args:
+            sessions: session names to search.
+            threshold: override :attr:`decision_threshold`.
+            contrast: override the ``contrast`` setting.
+            progress: a progress bar over sessions.
+
+        Returns:
+            spans (seconds, original stream) sorted by session and start, ``score`` = median DTAK.
+        """
+        from tqdm import tqdm
+
+        self._check_fitted()
+        names = self.corpus_.names if sessions is None else list(sessions)
+        t = self.decision_threshold if threshold is None else threshold
+        out = []
+        for name in tqdm(names, desc=f"retrieving {self.label_}", unit="session", disable=not progress):
+            out += apply_threshold(self.candidates(name, contrast), t)
+        return out
+
+    def forward(self, name: str) -> list[Span]:
+        """Detections in one session at :attr:`decision_threshold`."""
+        return self.retrieve([name])
+
+    def kept_fraction(self, sessions: Iterable[str] | None = None) -> float:
+        """Fraction of frames the temporal reduction kept, over ``sessions`` (default: those scored)."""
+        names = list(self._scores) if sessions is None else list(sessions)
+        red = [self.reduction(n) for n in names]
+        return sum(len(r) for r in red) / max(1, sum(r.n_frames for r in red))
