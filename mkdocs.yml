@@ -37,6 +37,9 @@ nav:
   - Architecture: architecture.md
   - Retrieval stages: stages.md
   - DTAK: dtak.md
+  - Retrieval: retrieval.md
+  - Discourse functions: analysis.md
+  - Recipes: recipes.md
   - Synthetic corpus: synthetic-corpus.md
   - Speech-driven DBN: dbn.md
   - Rendering: rendering.md

@@ -17,6 +17,7 @@ from .io import Corpus, Session, Span, read_motion
 from .io.bvh import ForwardKinematics
 from .prefilter import OneClassPrefilter, Prefilter
 from .reduce import Reduction, TemporalReducer
+from .retrieval import GestureRetriever
 from .segment import MultiScaleSegmenter, Segmentation
 from .speech import Prosody, ProsodyFeatures
 
@@ -25,7 +26,7 @@ __all__ = [
     "FormatError", "TorchGestureError",
     "ZNorm", "resample",
     "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
-    "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter",
+    "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter", "GestureRetriever",
     "DTAK", "MultiScaleDTAK",
     "ConstrainedDBN", "SlerpSmooth", "MotionGenerator", "load_generator", "Prosody", "ProsodyFeatures",
 ]

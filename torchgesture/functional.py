@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
 from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
+from .analysis import association_test, benjamini_hochberg, gesture_distribution
 from .evaluate_synthesis import canonical_correlation, velocity_statistics
 from .features import resample
 from .io.bvh import forward_kinematics
@@ -26,4 +27,5 @@ __all__ = [
     "prosody_features", "prosody_from_file",
     "forward_backward", "viterbi", "gaussian_log_prob", "slerp_smooth",
     "canonical_correlation", "velocity_statistics",
+    "gesture_distribution", "association_test", "benjamini_hochberg",
 ]
