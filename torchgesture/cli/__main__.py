@@ -12,7 +12,7 @@ import sys
 from ..errors import TorchGestureError
 
 #: Subcommand modules, in the order ``--help`` lists them.
-SUBCOMMANDS = ["info", "make_corpus", "retrieve", "render", "train_dbn", "train_generator", "synthesize", "analyze"]
+SUBCOMMANDS = ["info", "make_corpus", "retrieve", "render", "train_dbn", "train_generator", "synthesize", "analyze", "demo"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,22 @@
+"""The README's demo command, end to end on a tiny synthetic corpus (without the video)."""
+from __future__ import annotations
+
+import csv
+
+from torchgesture.cli.__main__ import main
+
+
+def test_demo_leaves_results_a_person_can_open(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--minutes", "3", "--dbn-iter", "2", "--no-render"]) == 0
+    index = (out / "index.html").read_text()
+    assert "report/report.html" in index
+    assert (out / "report" / "report.html").stat().st_size > 10_000
+    with open(out / "table2.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert {r[1] for r in rows[1:]} >= {"nod", "shake"}
+    for gesture in ("shake", "nod", "so_what", "to_fro", "regress"):
+        assert (out / "detections" / f"{gesture}.csv").exists()
+    assert any((out / "detections" / "elan").glob("*.eaf"))
+    for name in ("head_nod", "head_none", "hands_regress"):
+        assert (out / "synth" / f"{name}.npz").exists()
