@@ -44,4 +44,5 @@ nav:
   - Speech-driven DBN: dbn.md
   - Rendering: rendering.md
   - Generators and distributed EM: models.md
+  - Benchmarks: benchmarks.md
   - API reference: api.md
