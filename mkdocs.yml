@@ -44,5 +44,6 @@ nav:
   - Speech-driven DBN: dbn.md
   - Rendering: rendering.md
   - Generators and distributed EM: models.md
+  - Results: results.md
   - Benchmarks: benchmarks.md
   - API reference: api.md
