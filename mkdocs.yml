@@ -45,5 +45,6 @@ nav:
   - Rendering: rendering.md
   - Generators and distributed EM: models.md
   - Results: results.md
+  - Retrieval vs peers: results-peers.md
   - Benchmarks: benchmarks.md
   - API reference: api.md
