@@ -44,6 +44,7 @@ nav:
   - Speech-driven DBN: dbn.md
   - Rendering: rendering.md
   - Generators and distributed EM: models.md
+  - Learned retrieval: learned-retrieval.md
   - Results: results.md
   - Retrieval vs peers: results-peers.md
   - Benchmarks: benchmarks.md

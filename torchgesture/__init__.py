@@ -19,6 +19,7 @@ from .prefilter import OneClassPrefilter, Prefilter
 from .reduce import Reduction, TemporalReducer
 from .retrieval import GestureRetriever
 from .segment import MultiScaleSegmenter, Segmentation
+from .soft_dtak import SoftDTAK
 from .speech import Prosody, ProsodyFeatures
 
 __all__ = [
@@ -27,6 +28,6 @@ __all__ = [
     "ZNorm", "resample",
     "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
     "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter", "GestureRetriever",
-    "DTAK", "MultiScaleDTAK",
+    "DTAK", "MultiScaleDTAK", "SoftDTAK",
     "ConstrainedDBN", "SlerpSmooth", "MotionGenerator", "load_generator", "Prosody", "ProsodyFeatures",
 ]

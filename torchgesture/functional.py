@@ -15,6 +15,7 @@ from .io.smplx import smplx_region_features
 from .prefilter import prefilter_mask, segment_std
 from .reduce import collapse_runs, lbg_vq, original_span, reduce_span, temporal_reduction
 from .segment import multiscale_segments
+from .soft_dtak import soft_cdist_dtak, soft_dtak, soft_dtak_from_kernel
 from .speech import prosody_features, prosody_from_file
 
 __all__ = [
@@ -24,6 +25,7 @@ __all__ = [
     "multiscale_segments",
     "segment_std", "prefilter_mask",
     "dtak", "cdist_dtak", "multiscale_dtak", "gaussian_frame_kernel", "adaptive_sigma",
+    "soft_dtak", "soft_cdist_dtak", "soft_dtak_from_kernel",
     "prosody_features", "prosody_from_file",
     "forward_backward", "viterbi", "gaussian_log_prob", "slerp_smooth",
     "canonical_correlation", "velocity_statistics",

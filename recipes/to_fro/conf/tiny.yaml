@@ -1,0 +1,15 @@
+# Smoke test (tests/test_recipes.py): a 3-minute corpus, a small DBN, tiny previews.
+# Only the keys that differ from conf/default.yaml.
+corpus_minutes: 3
+corpus_session_minutes: 0.6    # 5 sessions: 2 examples, 2 tune, 1 search
+corpus_examples_per_gesture: 4
+dbn_states: 4
+dbn_iterations: 3
+synth_seconds: 3
+synth_baseline: false
+render_size: 96x72
+render_fps: 10
+render_examples: 1
+render_pad: 0.2
+analyze_permutations: 50
+analyze_thumbnails: 0

@@ -1,0 +1,264 @@
+"""The frame encoder trained through soft DTAK, its batches, save/load and the retriever hook."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchgesture.dtak import adaptive_sigma, cdist_dtak, multiscale_dtak
+from torchgesture.errors import FormatError
+from torchgesture.io.spans import Span
+from torchgesture.models.encoder import (
+    ContrastiveBatches,
+    EncodedAligner,
+    EncoderTraining,
+    FrameEncoder,
+    _loo_mean,
+    attach_encoder,
+    train_encoder,
+)
+
+STEPS = 40
+
+
+def _gesture(n: int, reverse: bool = False) -> torch.Tensor:
+    """Dimension 0 rises and falls, then dimension 1 (or the other way round with ``reverse``)."""
+    t = torch.linspace(0, 1, n)
+    a, b = torch.sin(math.pi * (2 * t).clamp(0, 1)), torch.sin(math.pi * (2 * t - 1).clamp(0, 1))
+    if reverse:
+        a, b = b, a
+    return 1.5 * torch.stack([a, b, torch.zeros(n)], 1)
+
+
+@pytest.fixture(scope="module")
+def toy():
+    """Five examples of the gesture; a stream of random walks and its time-reversed twin (the
+    same frames in the other order, which a frame-wise kernel alone cannot tell apart)."""
+    g = torch.Generator().manual_seed(0)
+    ex = [_gesture(int(n)) + 0.1 * torch.randn(1, 3, generator=g) for n in torch.randint(20, 30, (5,), generator=g)]
+    lengths = torch.tensor([len(e) for e in ex])
+    examples = torch.nn.utils.rnn.pad_sequence(ex, batch_first=True)
+    parts = []
+    for _ in range(10):
+        parts += [0.05 * torch.randn(40, 3, generator=g).cumsum(0), _gesture(25, reverse=True)]
+    return examples, lengths, torch.cat(parts)
+
+
+@pytest.fixture(scope="module")
+def trained(toy):
+    examples, lengths, stream = toy
+    return train_encoder(examples, lengths, [stream], steps=STEPS, dim=8, hidden=16, seed=0, progress=False,
+                         return_module=True)
+
+
+def _separation(encoder, toy):
+    """min positive leave-one-out score - max negative score, hard DTAK on the embeddings."""
+    examples, lengths, stream = toy
+    with torch.no_grad():
+        z = encoder(examples, lengths)
+        pos = _loo_mean(cdist_dtak(z, z, 0.5, lengths, lengths))
+        starts = torch.randint(0, len(stream) - 25, (100,), generator=torch.Generator().manual_seed(1))
+        zn = encoder.encode_windows(stream, starts, torch.full((100,), 25))
+        neg = cdist_dtak(zn, z, 0.5, None, lengths).mean(1)
+    return float(pos.min() - neg.max())
+
+
+# ------------------------------------------------------------------------------ FrameEncoder
+
+
+def test_encoder_shapes_norm_and_padding():
+    enc = FrameEncoder(3, dim=6, hidden=8)
+    x = torch.randn(3, 12, 3)
+    lengths = torch.tensor([12, 5, 1])
+    z = enc(x, lengths)
+    assert z.shape == (3, 12, 6)
+    assert torch.allclose(z[0].norm(dim=-1), torch.ones(12), atol=1e-6)
+    assert (z[1, 5:] == 0).all() and (z[2, 1:] == 0).all()
+    # a padded sequence encodes as if alone, whatever the padding holds
+    x[1, 5:] = 1e6
+    for i, n in enumerate(lengths.tolist()):
+        assert torch.allclose(enc(x, lengths)[i, :n], enc(x[i, :n]), atol=1e-6)
+    assert enc(x[0]).shape == (12, 6)
+    assert enc(x.double()).dtype == torch.float32  # weights decide the dtype
+
+
+def test_encode_windows_equal_slices_of_the_stream():
+    enc = FrameEncoder(2, dim=4, hidden=8, kernel_size=3, layers=3)
+    assert enc.context == 3
+    stream = torch.randn(40, 2)
+    full = enc(stream)
+    starts, lengths = torch.tensor([0, 1, 17, 30]), torch.tensor([6, 9, 4, 10])
+    w = enc.encode_windows(stream, starts, lengths)
+    assert w.shape == (4, 10, 4)
+    for k, (a, n) in enumerate(zip(starts.tolist(), lengths.tolist())):
+        assert torch.allclose(w[k, :n], full[a:a + n], atol=1e-6)
+        assert (w[k, n:] == 0).all()
+
+
+def test_mlp_has_no_context():
+    enc = FrameEncoder(3, dim=4, kernel_size=1)
+    x = torch.randn(10, 3)
+    assert enc.context == 0
+    assert torch.allclose(enc(x)[3], enc(x[3:4])[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"kernel_size": 4}, "odd"), ({"dim": 0}, "dim"), ({"layers": 0}, "layers"), ({"in_dim": 2.5}, "in_dim"),
+])
+def test_encoder_bad_config(kwargs, match):
+    args = {"in_dim": 3, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        FrameEncoder(**args)
+
+
+def test_encoder_bad_input():
+    enc = FrameEncoder(3)
+    with pytest.raises(ValueError, match="3 features"):
+        enc(torch.zeros(2, 5, 4))
+    with pytest.raises(ValueError, match="lengths"):
+        enc(torch.zeros(2, 5, 3), torch.tensor([5, 6]))
+    with pytest.raises(ValueError, match="inside the stream"):
+        enc.encode_windows(torch.zeros(10, 3), torch.tensor([8]), torch.tensor([3]))
+
+
+def test_save_load_roundtrip(tmp_path: Path):
+    enc = FrameEncoder(3, dim=5, hidden=7, kernel_size=3, layers=1)
+    path = enc.save(tmp_path / "enc.pt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["enc.pt"]  # no temp file left
+    back = FrameEncoder.load(path)
+    assert back.config == enc.config
+    x = torch.randn(20, 3)
+    assert torch.equal(back(x), enc(x))
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(FormatError, match="bad.pt"):
+        FrameEncoder.load(tmp_path / "bad.pt")
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(FormatError, match="format tag"):
+        FrameEncoder.load(tmp_path / "other.pt")
+
+
+# ------------------------------------------------------------------------------ batches
+
+
+def test_batches_are_seeded_and_respect_windows(toy):
+    examples, lengths, stream = toy
+    windows = [torch.tensor([[0, 20], [100, 30], [300, 25]])]
+    data = ContrastiveBatches(examples, lengths, [stream], steps=5, n_negatives=64, windows=windows, crop=0.2,
+                              scale=0.3, noise=0.01, seed=3)
+    assert len(data) == 5
+    a, b = data[2], ContrastiveBatches(examples, lengths, [stream], 5, 64, windows, crop=0.2, scale=0.3, noise=0.01,
+                                       seed=3)[2]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.equal(a["pos"], data[3]["pos"])
+    pairs = set(zip(a["neg_start"].tolist(), a["neg_len"].tolist()))
+    assert pairs <= {(0, 20), (100, 30), (300, 25)} and len(pairs) == 3
+    assert a["pos"].shape[0] == 5 and (a["pos_len"] <= lengths).all() and (a["pos_len"] >= 0.6 * lengths - 1).all()
+    with pytest.raises(IndexError):
+        data[5]
+
+
+def test_batches_any_window_and_hard_negatives(toy):
+    examples, lengths, stream = toy
+    data = ContrastiveBatches(examples, lengths, [stream, stream[:50]], steps=1, n_negatives=200,
+                              hard_negatives=[torch.zeros(7, 3), torch.ones(9, 3)], n_hard=1)
+    item = data[0]
+    lo, hi = math.floor(0.9 * int(lengths.min())), math.ceil(1.3 * int(lengths.max()))
+    assert ((item["neg_len"] >= lo) & (item["neg_len"] <= hi)).all()
+    ends = item["neg_start"] + item["neg_len"]
+    assert (ends <= torch.where(item["neg_stream"] == 1, 50, len(stream))).all()
+    assert set(item["neg_stream"].tolist()) == {0, 1}
+    assert item["hard"].shape[0] == 1 and item["hard_len"].tolist()[0] in (7, 9)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"windows": [torch.tensor([[500, 10]])]}, "inside its stream"),
+    ({"windows": []}, "one tensor per stream"),
+    ({"crop": 0.6}, "crop"),
+    ({"hard_negatives": [torch.zeros(5, 2)]}, "hard_negatives"),
+])
+def test_batches_errors(toy, kwargs, match):
+    examples, lengths, stream = toy
+    with pytest.raises(ValueError, match=match):
+        ContrastiveBatches(examples, lengths, [stream[:400]], steps=2, **kwargs)
+    with pytest.raises(ValueError, match="two examples"):
+        ContrastiveBatches(examples[:1], lengths[:1], [stream], steps=2)
+
+
+# ------------------------------------------------------------------------------ training
+
+
+def test_training_lowers_the_loss_and_separates(toy, trained):
+    encoder, module = trained
+    assert isinstance(module, EncoderTraining) and len(module.history) == STEPS
+    loss = [h[0] for h in module.history]
+    assert sum(loss[-5:]) / 5 < 0.5 * sum(loss[:5]) / 5
+    assert not encoder.training
+    # the untrained network with the same seed is the starting point
+    torch.manual_seed(0)
+    assert _separation(encoder, toy) > _separation(FrameEncoder(3, dim=8, hidden=16), toy) + 0.1
+
+
+def test_training_is_reproducible(toy, trained):
+    examples, lengths, stream = toy
+    again = train_encoder(examples, lengths, [stream], steps=STEPS, dim=8, hidden=16, seed=0, progress=False)
+    for (k, a), b in zip(trained[0].state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), k
+
+
+# ------------------------------------------------------------------------------ inference
+
+
+def test_encoded_aligner_is_dtak_on_encodings(trained, toy):
+    encoder = trained[0]
+    examples, lengths, stream = toy
+    al = EncodedAligner(encoder, sigma=0.4)
+    starts, seg_lengths = torch.arange(0, 100, 7), torch.tensor([18, 25, 31])
+    out = al(stream.double(), starts, seg_lengths, examples.double(), lengths)
+    with torch.no_grad():
+        ref = multiscale_dtak(encoder(stream).double(), starts, seg_lengths, encoder(examples, lengths).double(),
+                              lengths, 0.4)
+    assert out.dtype == torch.float64 and torch.allclose(out, ref, atol=1e-12)
+    pw = al.pairwise(examples, examples, lengths, lengths)
+    assert pw.shape == (5, 5) and torch.allclose(pw.diagonal(), torch.ones(5), atol=1e-6)
+    with pytest.raises(ValueError, match="sigma"):
+        EncodedAligner(encoder, sigma=0.0)
+    with pytest.raises(ValueError, match="FrameEncoder"):
+        EncodedAligner(torch.nn.Linear(3, 3))
+
+
+def test_attach_encoder_to_retriever(tmp_path: Path):
+    from torchgesture.io.bvh import write_bvh
+    from torchgesture.retrieval import GestureRetriever, _median
+
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(900) / 30.0
+    nod = ((t % 10 > 2) & (t % 10 < 3)).float() * (2 * math.pi * (t % 10 - 2)).sin().abs() * 15
+    head = torch.stack([torch.zeros(900), nod + 0.2 * torch.randn(900, generator=g), torch.zeros(900)], 1)
+    write_bvh(tmp_path / "s1.bvh", {"head": head}, 30.0)
+    r = GestureRetriever.default().fit(tmp_path, [Span(2, 3, "nod", "s1"), Span(12, 13, "nod", "s1")], "nod", "head")
+    with pytest.raises(RuntimeError, match="fitted"):
+        attach_encoder(GestureRetriever.default(), FrameEncoder(3))
+    red = r.reduction("s1")
+    encoder = train_encoder(r.example_frames_, r.example_lengths_, [red.frames], steps=5, dim=4, hidden=8,
+                            progress=False)
+    attach_encoder(r, encoder, sigma=0.5)
+    assert isinstance(r.aligner_, EncodedAligner) and r.sigma_ == 0.5
+    assert r.loo_scores_.shape == (2,)
+    # the scores the retriever computes are the median hard DTAK on encoded frames
+    sc = r.score_session("s1")
+    s, l = sc.passed.nonzero(as_tuple=True)
+    s, l = s[:3], l[:3]
+    stream = torch.cat([red.frames.double(), red.frames[-1:].double().expand(int(sc.segmentation.lengths[-1]), -1)])
+    ref = _median(EncodedAligner(encoder, 0.5)(stream, sc.segmentation.starts[s], sc.segmentation.lengths,
+                                               r.example_frames_, r.example_lengths_).double(), -1)
+    assert torch.allclose(sc.score[s, l], ref[torch.arange(len(s)), l], atol=1e-12)
+    spans = r.retrieve(threshold=-1.0)
+    assert spans and all(sp.label == "nod" and 0 <= sp.score <= 1 + 1e-9 for sp in spans)
+    # the width may come from the encoded examples by the plain pipeline's rule
+    r2 = GestureRetriever.default().fit(tmp_path, r.examples_, "nod", "head")
+    attach_encoder(r2, encoder, sigma="median")
+    with torch.no_grad():
+        z = encoder(r2.example_frames_, r2.example_lengths_).double()
+    assert r2.sigma_ == pytest.approx(adaptive_sigma(z, r2.example_lengths_, rule="median"))

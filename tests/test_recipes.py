@@ -1,0 +1,247 @@
+"""The recipes (recipes/*/run.sh): their shared helpers, and every recipe end to end on conf/tiny.yaml.
+
+The end-to-end tests run the real scripts in subprocesses, with the experiment directories under
+``tmp_path`` (``--exp``) and the corpora in one directory shared by the synthetic recipes
+(``--data``; under pytest-xdist, shared by the workers). Per region, the recipes run stages 0-5
+first and then 6-9, so the later ones find their siblings' detections and DBN. See docs/recipes.md.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ROOT / "recipes"
+SYNTHETIC = {"head": ["shake", "nod"], "hands": ["so_what", "to_fro", "regress"]}
+SHARED_DATA = Path(os.environ.get("TORCHGESTURE_DATA", ROOT.parent / "shared" / "data"))
+
+
+def _load(path: Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+config = _load(RECIPES / "common" / "config.py", "recipe_config")
+
+
+
+
+def _gl_works() -> bool:
+    """Whether the render stage can run here (an offscreen GL back end)."""
+    for name in ("pyrender", "OpenGL", "av"):
+        if importlib.util.find_spec(name) is None:
+            return False
+    from render import compat
+
+    try:
+        compat.select_backend()
+    except compat.GLUnavailableError:
+        return False
+    return True
+
+
+def _env() -> dict[str, str]:
+    # one thread per process: the recipes run beside the other test workers on 2 cores
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1", PYTHON=sys.executable)
+    env.pop("PYTHONPATH", None)
+    return env
+
+
+def run_recipe(name: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([str(RECIPES / name / "run.sh"), *args], cwd=RECIPES / name, env=_env(),
+                          capture_output=True, text=True, timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"recipes/{name}/run.sh {' '.join(args)} failed ({proc.returncode}):\n"
+                             f"{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+    return proc
+
+
+@pytest.fixture(scope="session")
+def shared_root(tmp_path_factory) -> Path:
+    """A directory every xdist worker of this run shares (the corpus is built once)."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "recipe-data"
+    root.mkdir(exist_ok=True)
+    return root
+
+
+# --------------------------------------------------------------------------------------------
+# the configuration helper and the option parser
+
+
+def test_config_doctests():
+    import doctest
+
+    assert doctest.testmod(config).failed == 0
+
+
+def test_config_layers_overrides_and_stage_hashes(tmp_path):
+    defaults = tmp_path / "default.yaml"
+    defaults.write_text("corpus_minutes: 10\nretrieval_sigma: 0.1\ndbn: {states: 16}\nrender_size: 640x480\n"
+                        "dbn_gestures: [shake, nod]\nretrieval_contrast: true\n")
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text("corpus_minutes: 3\n")
+    cfg = config.resolve(defaults, tiny, ["dbn-states=4", "retrieval_contrast=false"], ["gesture=shake"])
+    assert cfg == {"gesture": "shake", "corpus_minutes": 3, "retrieval_sigma": 0.1, "dbn_states": 4,
+                   "render_size": "640x480", "dbn_gestures": ["shake", "nod"], "retrieval_contrast": False}
+    assert config.shell_value(cfg["dbn_gestures"]) == "'shake nod'"
+    assert config.shell_value(cfg["retrieval_contrast"]) == "false"
+    # a key changes the digests of its stage and the later ones only
+    base = config.stage_hashes(cfg)
+    for key, value, stage in (("render_size", "96x72", 8), ("dbn_states", 8, 6), ("corpus_minutes", 5, 0),
+                              ("retrieval_sigma", 0.2, 3)):
+        changed = config.stage_hashes({**cfg, key: value})
+        assert changed[:stage] == base[:stage] and all(a != b for a, b in zip(changed[stage:], base[stage:])), key
+    with pytest.raises(SystemExit, match="unknown option --dbn-stats"):
+        config.resolve(defaults, None, ["dbn-stats=4"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("retrieval_sigmaa: 1\n")
+    with pytest.raises(SystemExit, match="unknown key 'retrieval_sigmaa'"):
+        config.resolve(defaults, bad, [])
+    bad.write_text("sigma: 1\n")
+    with pytest.raises(SystemExit, match="no known prefix"):
+        config.resolve(bad, None, [])
+
+
+def test_every_recipe_config_resolves():
+    for conf in sorted(RECIPES.glob("*/conf/*.yaml")):
+        cfg = config.resolve(conf.parent / "default.yaml", conf, [], ["gesture=x", "region=head"])
+        assert len(config.stage_hashes(cfg)) == config.N_STAGES, conf
+    assert sorted(p.parent.name for p in RECIPES.glob("*/run.sh")) == ["bandai", "nod", "regress", "shake",
+                                                                        "so_what", "to_fro"]
+
+
+def test_run_sh_options(tmp_path):
+    out = run_recipe("shake", "--help").stdout
+    assert "--stop-stage" in out and "6 train_dbn" in out
+    bad = run_recipe("shake", "--stage", "x", check=False)
+    assert bad.returncode != 0 and "expects a stage number" in bad.stderr
+    bad = run_recipe("shake", "--exp", str(tmp_path / "e"), "--no-such-key", "1", check=False)
+    assert bad.returncode != 0 and "unknown option --no-such-key" in bad.stderr
+    # a stage whose inputs are not done refuses to run
+    bad = run_recipe("shake", "--exp", str(tmp_path / "e"), "--data", str(tmp_path / "d"), "--stage", "5",
+                     "--stop-stage", "5", check=False)
+    assert bad.returncode != 0 and "needs stage 4" in bad.stderr
+
+
+def test_bandai_clip_choice():
+    from torchgesture.datasets.bandai import Clip
+
+    prepare = _load(RECIPES / "bandai" / "local" / "prepare.py", "bandai_prepare")
+    clips = [Clip(Path(f"dataset-1_{c}_normal_{i:03d}.bvh"), c, "normal")
+             for c, n in (("bye", 10), ("guide", 8), ("walk", 7), ("bow", 5), ("run", 4)) for i in range(n)]
+    chosen = prepare.choose_clips(clips, ["bye", "guide"], ["walk", "bow"], 3, 2, 6, seed=0)
+    count = {c: sum(x.content == c for x in chosen) for c in ("bye", "guide", "walk", "bow", "run")}
+    assert count["bye"] == count["guide"] == 5 and count["walk"] + count["bow"] == 6 and count["run"] == 0
+    assert chosen == [c for c in clips if c in chosen]  # input order kept
+    assert prepare.choose_clips(clips, ["bye", "guide"], "all", 3, 0, 0, seed=0) == clips
+    assert prepare.choose_clips(clips, ["bye"], ["walk"], 3, 2, 6, seed=1) != prepare.choose_clips(
+        clips, ["bye"], ["walk"], 3, 2, 6, seed=2)
+    with pytest.raises(SystemExit, match="no clips of wave"):
+        prepare.choose_clips(clips, ["wave"], "all", 3, 0, 0, seed=0)
+
+
+# --------------------------------------------------------------------------------------------
+# end to end
+
+
+def _check_retrieval(exp: Path, gestures: list[str], region: str) -> None:
+    from torchgesture.io.annotations import read_csv
+
+    kept = float(re.search(r"^kept_fraction (\S+)$", (exp / "kept_fraction.txt").read_text(), re.M).group(1))
+    assert 0.0 < kept < 1.0
+    for g in gestures:
+        pf = json.loads((exp / f"prefilter_{g}.json").read_text())
+        assert pf["gesture"] == g and pf["selected"] and 0.0 <= pf["fused_loo_accuracy"] <= 1.0
+        th = json.loads((exp / f"threshold_{g}.json").read_text())
+        assert th["policy"] == "cv" and len(th["folds"]) == 3 and not math.isnan(th["threshold"])
+        det = read_csv(exp / f"detections_{g}.csv")
+        assert {d.label for d in det} <= {g}
+        assert all(d.score is not None and d.score >= th["threshold"] for d in det)
+    report = (exp / "report.md").read_text()
+    for g in gestures:
+        assert f"| {region} | {g} |" in report and "| search | " in report
+
+
+def _check_synthesis(exp: Path, gesture: str, region: str, render: bool) -> None:
+    from torchgesture.io import read_npz
+
+    assert (exp / "dbn" / "model.pt").stat().st_size > 0
+    held = (exp / "dbn" / "holdout.txt").read_text().strip()
+    assert not (exp / "dbn" / "train_corpus" / f"{held}.wav").exists()
+    assert held not in {line.split(",")[0] for line in (exp / "dbn" / "detections.csv").read_text().splitlines()}
+    motion = read_npz(exp / "synth" / f"{gesture}.npz")
+    assert motion.regions[region].shape == (90, 3 if region == "head" else 12)  # synth_seconds 3 at 30 fps
+    if render:
+        assert (exp / "render" / "detection_01.mp4").stat().st_size > 0
+        assert (exp / "render" / f"synthesized_{gesture}.mp4").stat().st_size > 0
+    assert (exp / "analysis" / "report.html").stat().st_size > 0
+
+
+@pytest.mark.parametrize("region", ["head", "hands"])
+def test_synthetic_recipes_end_to_end(region, tmp_path, shared_root):
+    render = _gl_works()
+    names = SYNTHETIC[region]
+    common = ["--conf", "conf/tiny.yaml", "--data", str(shared_root)]
+    exp = {n: tmp_path / "exp" / n for n in names}
+    for n in names:
+        run_recipe(n, *common, "--exp", str(exp[n]), "--stop-stage", "5")
+        _check_retrieval(exp[n], [n], region)
+    for i, n in enumerate(names):
+        if render:
+            out = run_recipe(n, *common, "--exp", str(exp[n])).stdout
+        else:  # no GL back end: everything but the render stage
+            out = run_recipe(n, *common, "--exp", str(exp[n]), "--stop-stage", "7").stdout
+            out += run_recipe(n, *common, "--exp", str(exp[n]), "--stage", "9").stdout
+        assert "retrieving" not in out, f"{n} retrieved a sibling's gesture itself:\n{out}"
+        if i > 0:  # the siblings' inputs are the same: the DBN is trained once per region
+            assert "trained on the same inputs; copied it" in out, out
+        sources = dict(line.split(" ", 1) for line in (exp[n] / "dbn" / "sources.txt").read_text().splitlines())
+        assert sources == {g: str(exp[g] / f"detections_{g}.csv") for g in names}
+        _check_synthesis(exp[n], n, region, render)
+    # a second run finds every stage done; a changed key reruns its stage only
+    out = run_recipe(names[0], *common, "--exp", str(exp[names[0]]), "--stop-stage", "5").stdout
+    assert out.count("done already") == 6, out
+    if render:
+        out = run_recipe(names[0], *common, "--exp", str(exp[names[0]]), "--analyze-permutations", "20").stdout
+        assert out.count("done already") == 9 and "stage 9 analyze\n" in out, out
+    if region == "head":  # the RESULTS.md writer
+        results = tmp_path / "RESULTS.md"
+        subprocess.run([sys.executable, str(RECIPES / "common" / "steps.py"), "results", str(exp["nod"]), "--out",
+                        str(results)], check=True, env=_env(), capture_output=True)
+        text = results.read_text()
+        assert "| nod | " in text and "(copied) " in text and "## Time per stage" in text, text
+
+
+def test_bandai_recipe(tmp_path):
+    if not (SHARED_DATA / "bandai-namco").is_dir():
+        pytest.skip(f"the Bandai-Namco data is not at {SHARED_DATA / 'bandai-namco'} (set TORCHGESTURE_DATA)")
+    from torchgesture.io.annotations import read_csv
+
+    exp = tmp_path / "exp" / "bandai"
+    render = _gl_works()
+    common = ["--conf", "conf/tiny.yaml", "--exp", str(exp), "--data", str(tmp_path / "data")]
+    out = run_recipe("bandai", *common, "--stop-stage", "8" if render else "7").stdout
+    assert out.count("corpus has no speech") == 2  # stages 6 and 7
+    _check_retrieval(exp, ["wave_both", "guide"], "hands")
+    corpus = Path((exp / "corpus.path").read_text().strip())
+    splits = dict(line.split(",") for line in (corpus / "splits.csv").read_text().split()[1:])
+    assert splits == {"bandai_examples": "examples", "bandai_tune_1": "tune", "bandai_search_1": "search"}
+    assert {s.session for s in read_csv(corpus / "examples.csv")} == {"bandai_examples"}
+    truth = read_csv(corpus / "truth.csv")
+    for g in ("wave_both", "guide"):
+        assert {s.session for s in truth if s.label == g} - {"bandai_examples"}, f"no {g} clip in the streams"
+    # the clips are links into the shared data, not copies
+    assert all(p.is_symlink() for p in (corpus / "clips").rglob("*.bvh"))
+    if render:
+        assert (exp / "render" / "detection_01.mp4").stat().st_size > 0

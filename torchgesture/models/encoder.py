@@ -1,0 +1,539 @@
+"""A frame encoder learned from the few examples through soft DTAK (beyond the paper).
+
+The paper scores candidate segments by DTAK on z-normalised joint angles. Here a small temporal
+convolution maps each frame (with a few frames of context) to a unit vector of dimension ``dim``
+and is trained so that, under :func:`~torchgesture.soft_dtak.soft_cdist_dtak`, the examples of
+the gesture score high against each other and random segments of the searched streams score low
+(InfoNCE). At inference the ordinary hard, fast DTAK runs on the encoded frames:
+:class:`EncodedAligner` takes the place of :class:`~torchgesture.dtak.MultiScaleDTAK` in
+:class:`~torchgesture.retrieval.GestureRetriever` (:func:`attach_encoder`).
+
+- :class:`FrameEncoder` — ``(N, T, D)`` frames → ``(N, T, dim)`` unit vectors; borders and
+  padding are replicated, so a sequence encodes the same alone or in a padded batch, and
+  :meth:`FrameEncoder.encode_windows` gives windows of a stream exactly as slices of the encoded
+  stream.
+- :class:`ContrastiveBatches` — the seeded training batches (cropped examples, random stream
+  windows, optional hard negatives).
+- :class:`EncoderTraining` — the :class:`lightning.LightningModule`; :func:`train_encoder` runs it
+  on CPU with a progress bar.
+- :class:`EncodedAligner` and :func:`attach_encoder` — inference in the retriever.
+
+The design and the measurements are in ``docs/learned-retrieval.md``.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import pickle
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ..dtak import adaptive_sigma, cdist_dtak, multiscale_dtak
+from ..errors import FormatError
+from ..retrieval import loo_scores
+from ..soft_dtak import soft_cdist_dtak
+
+__all__ = [
+    "DEFAULT_SIGMA",
+    "ContrastiveBatches",
+    "EncodedAligner",
+    "EncoderTraining",
+    "FrameEncoder",
+    "attach_encoder",
+    "train_encoder",
+]
+
+#: Default kernel width on the unit-sphere embeddings (distances lie in [0, 2]).
+DEFAULT_SIGMA = 0.5
+
+
+def _lengths_or_full(lengths, n: int, t: int, device) -> torch.Tensor:
+    if lengths is None:
+        return torch.full((n,), t, dtype=torch.long, device=device)
+    lengths = torch.as_tensor(lengths, device=device).long()
+    if lengths.shape != (n,) or (n and (int(lengths.min()) < 1 or int(lengths.max()) > t)):
+        raise ValueError(f"lengths must be ({n},) integers in [1, {t}], got {lengths.tolist()}")
+    return lengths
+
+
+class FrameEncoder(nn.Module):
+    """Frames → unit-norm embeddings by a small 1-D temporal convolution.
+
+    ``layers`` valid convolutions of width ``kernel_size`` (GELU between them) and a 1×1 output
+    convolution, plus a linear skip from the centre frame; the result is L2-normalised, so a
+    Gaussian kernel width (``sigma`` ≈ 0.5) keeps its meaning whatever the training does.
+    ``kernel_size=1`` is a per-frame MLP. Each frame sees ``context = layers * (kernel_size - 1) // 2``
+    frames on each side; borders and padding repeat the first / last valid frame.
+
+    Args:
+        in_dim: frame dimension ``D`` (3 for the head, 12 for the hands).
+        dim: embedding dimension.
+        hidden: channels of the hidden convolutions.
+        kernel_size: odd temporal width.
+        layers: number of hidden convolutions (>= 1).
+
+    >>> enc = FrameEncoder(3, dim=8)
+    >>> z = enc(torch.randn(2, 10, 3), torch.tensor([10, 4]))
+    >>> z.shape, bool(torch.allclose(z[0].norm(dim=-1), torch.ones(10)))
+    (torch.Size([2, 10, 8]), True)
+    """
+
+    def __init__(self, in_dim: int, dim: int = 12, hidden: int = 64, kernel_size: int = 5, layers: int = 2):
+        super().__init__()
+        for name, v in (("in_dim", in_dim), ("dim", dim), ("hidden", hidden), ("layers", layers)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be a positive odd integer, got {kernel_size!r}")
+        self.config = {"in_dim": in_dim, "dim": dim, "hidden": hidden, "kernel_size": kernel_size, "layers": layers}
+        self.context = layers * (kernel_size - 1) // 2
+        convs = []
+        for i in range(layers):
+            convs += [nn.Conv1d(in_dim if i == 0 else hidden, hidden, kernel_size), nn.GELU()]
+        self.body = nn.Sequential(*convs, nn.Conv1d(hidden, dim, 1))
+        self.skip = nn.Linear(in_dim, dim)
+
+    @property
+    def in_dim(self) -> int:
+        return self.config["in_dim"]
+
+    @property
+    def dim(self) -> int:
+        return self.config["dim"]
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        """x ``(N, T + 2 context, D)`` (context included) → ``(N, T, dim)``."""
+        c = self.context
+        x = x.to(self.skip.weight.dtype)
+        h = self.body(x.transpose(1, 2)).transpose(1, 2)
+        return F.normalize(h + self.skip(x[:, c:x.shape[1] - c]), dim=-1)
+
+    def _check(self, x: torch.Tensor, what: str) -> None:
+        if not isinstance(x, torch.Tensor) or not x.is_floating_point():
+            raise ValueError(f"{what} must be a floating-point tensor, got {type(x).__name__}")
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"{what} must have {self.in_dim} features in its last dimension, got {tuple(x.shape)}")
+
+    def forward(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Encode ``(N, T, D)`` padded sequences (or one ``(T, D)``) → ``(N, T, dim)`` (or ``(T, dim)``).
+
+        Frames past ``lengths`` come out as zeros; every sequence is encoded as if alone.
+        """
+        self._check(x, "x")
+        if x.ndim == 2:
+            return self.forward(x[None])[0]
+        if x.ndim != 3 or x.shape[1] < 1:
+            raise ValueError(f"x must have shape (N, T, D) or (T, D), got {tuple(x.shape)}")
+        n, t, _ = x.shape
+        lengths = _lengths_or_full(lengths, n, t, x.device)
+        idx = torch.arange(-self.context, t + self.context, device=x.device)
+        idx = torch.minimum(idx.clamp_min(0)[None, :], lengths[:, None] - 1)  # replicate borders and padding
+        z = self._encode(x.gather(1, idx[..., None].expand(-1, -1, x.shape[2])))
+        keep = torch.arange(t, device=x.device)[None, :, None] < lengths[:, None, None]
+        return torch.where(keep, z, 0.0)
+
+    def encode_windows(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """Windows ``stream[starts[k] : starts[k] + lengths[k]]`` encoded with the stream's own
+        context: equal to slices of ``self(stream)`` → padded ``(K, max(lengths), dim)``.
+
+        >>> enc = FrameEncoder(2, dim=4); s = torch.randn(30, 2)
+        >>> w = enc.encode_windows(s, torch.tensor([0, 12]), torch.tensor([5, 9]))
+        >>> bool(torch.allclose(w[1, :9], enc(s)[12:21], atol=1e-6))
+        True
+        """
+        self._check(stream, "stream")
+        if stream.ndim != 2:
+            raise ValueError(f"stream must have shape (T, D), got {tuple(stream.shape)}")
+        starts, lengths = torch.as_tensor(starts).long(), torch.as_tensor(lengths).long()
+        if starts.shape != lengths.shape or starts.ndim != 1 or len(starts) == 0:
+            raise ValueError("starts and lengths must be non-empty (K,) tensors of the same shape")
+        if int(lengths.min()) < 1 or int(starts.min()) < 0 or int((starts + lengths).max()) > stream.shape[0]:
+            raise ValueError(f"windows must lie inside the stream of {stream.shape[0]} frames")
+        c, lmax = self.context, int(lengths.max())
+        idx = starts[:, None] + torch.arange(-c, lmax + c)[None, :]
+        idx = idx.clamp(0, stream.shape[0] - 1).to(stream.device)
+        z = self._encode(stream[idx])
+        keep = torch.arange(lmax, device=stream.device)[None, :, None] < lengths.to(stream.device)[:, None, None]
+        return torch.where(keep, z, 0.0)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the configuration and weights (temp file + ``os.replace``)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save({"format": "torchgesture.FrameEncoder", "config": self.config,
+                    "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()}}, tmp)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location="cpu") -> FrameEncoder:
+        """Read a :meth:`save` file.
+
+        Raises:
+            FormatError: not a FrameEncoder file, or weights that do not fit the configuration.
+        """
+        try:
+            blob = torch.load(path, map_location=map_location, weights_only=True)
+        except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
+            raise FormatError(path, f"cannot read a FrameEncoder: {err}") from None
+        if not isinstance(blob, dict) or blob.get("format") != "torchgesture.FrameEncoder":
+            raise FormatError(path, "not a torchgesture FrameEncoder file (missing format tag)")
+        enc = cls(**blob["config"])
+        try:
+            enc.load_state_dict(blob["state_dict"])
+        except RuntimeError as err:
+            raise FormatError(path, f"weights do not match the configuration: {err}") from None
+        return enc
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.config.items())
+
+
+# --------------------------------------------------------------------------------------------
+# training data
+
+
+class ContrastiveBatches(torch.utils.data.Dataset):
+    """``steps`` seeded training batches; batch ``i`` depends only on ``(seed, i)``.
+
+    A batch holds every example, each cropped by up to ``crop`` of its length at each end (the
+    candidates of a search are imperfectly segmented too), its excursions about its mean scaled
+    by a factor in ``[1 / (1 + scale), 1 + scale]`` (log-uniform; acting styles differ in
+    amplitude) and ``noise`` (standard deviation) added, and ``n_negatives`` windows drawn
+    uniformly from ``windows`` of ``streams`` (default: any window with a length between 0.9 ×
+    the shortest and 1.3 × the longest example, the segmenter's range), plus up to ``n_hard`` of
+    the ``hard_negatives`` (e.g. the examples of a contrasted gesture).
+
+    Args:
+        examples: ``(E, L, D)`` padded example frames; example_lengths: ``(E,)``.
+        streams: the sequences negatives are cut from, each ``(T_k, D)``.
+        windows: per stream, an ``(K_k, 2)`` long tensor of allowed ``[start, length]``; None = any.
+        hard_negatives: extra negative sequences ``(L_h, D)``.
+
+    Items are dicts: ``pos (E, Lp, D)``, ``pos_len (E,)``, ``neg_stream (N,)``, ``neg_start (N,)``,
+    ``neg_len (N,)``, ``hard (H, Lh, D)``, ``hard_len (H,)``.
+    """
+
+    def __init__(self, examples: torch.Tensor, example_lengths: torch.Tensor, streams: Sequence[torch.Tensor],
+                 steps: int, n_negatives: int = 32, windows: Sequence[torch.Tensor] | None = None,
+                 hard_negatives: Sequence[torch.Tensor] = (), n_hard: int = 16, crop: float = 0.1,
+                 scale: float = 0.0, noise: float = 0.0, seed: int = 0):
+        if examples.ndim != 3 or examples.shape[0] < 2:
+            raise ValueError(f"examples must be (E, L, D) with at least two examples, got {tuple(examples.shape)}")
+        self.examples = examples.detach().float()
+        self.lengths = _lengths_or_full(example_lengths, examples.shape[0], examples.shape[1], "cpu")
+        self.streams = [s.detach().float() for s in streams]
+        d = examples.shape[2]
+        if not self.streams or any(s.ndim != 2 or s.shape[1] != d for s in self.streams):
+            raise ValueError(f"streams must be a non-empty list of (T, {d}) tensors")
+        if steps < 1 or n_negatives < 1 or not 0 <= crop < 0.5 or scale < 0 or noise < 0:
+            raise ValueError(f"need steps >= 1, n_negatives >= 1, 0 <= crop < 0.5, scale >= 0 and noise >= 0, got "
+                             f"{steps}, {n_negatives}, {crop}, {scale}, {noise}")
+        self.steps, self.n_negatives, self.n_hard, self.crop, self.seed = steps, n_negatives, n_hard, crop, seed
+        self.scale, self.noise = scale, noise
+        # drawable windows as (stream, start, length, number of start offsets): one offset for a
+        # given window, every start that fits for "any window of this length"
+        items = []
+        if windows is None:
+            lo = max(1, math.floor(0.9 * int(self.lengths.min())))
+            hi = math.ceil(1.3 * int(self.lengths.max()))
+            for k, s in enumerate(self.streams):
+                items += [(k, 0, n, s.shape[0] - n + 1) for n in range(lo, min(hi, s.shape[0]) + 1)]
+        else:
+            if len(windows) != len(self.streams):
+                raise ValueError(f"windows must list one tensor per stream ({len(self.streams)}), got {len(windows)}")
+            for k, (w, s) in enumerate(zip(windows, self.streams)):
+                w = torch.as_tensor(w).long()
+                if w.ndim != 2 or w.shape[1] != 2 or (len(w) and (int(w[:, 1].min()) < 1 or int(w[:, 0].min()) < 0
+                                                                  or int(w.sum(1).max()) > s.shape[0])):
+                    raise ValueError(f"windows[{k}] must be (K, 2) [start, length] inside its stream")
+                items += [(k, a, n, 1) for a, n in w.tolist()]
+        if not items:
+            raise ValueError("no negative window fits in the streams")
+        self._items = np.array(items, dtype=np.int64)
+        self._cum = np.cumsum(self._items[:, 3])
+        self.hard = [h.detach().float() for h in hard_negatives]
+        if any(h.ndim != 2 or h.shape[1] != d or h.shape[0] < 1 for h in self.hard):
+            raise ValueError(f"hard_negatives must be (L, {d}) tensors")
+
+    def __len__(self) -> int:
+        return self.steps
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < self.steps:
+            raise IndexError(i)
+        rng = np.random.default_rng([self.seed, i])
+        # cropped positives
+        n = self.lengths.numpy()
+        cut = np.floor(self.crop * n * rng.random((2, len(n)))).astype(np.int64)
+        cut = np.minimum(cut, np.maximum(n - 2, 0) // 2)  # keep at least two frames
+        a, b = cut[0], n - cut[1]
+        pl = torch.from_numpy(b - a)
+        idx = torch.from_numpy(a)[:, None] + torch.arange(int(pl.max()))[None, :]
+        idx = torch.minimum(idx, torch.from_numpy(b - 1)[:, None])
+        pos = self.examples.gather(1, idx[..., None].expand(-1, -1, self.examples.shape[2]))
+        if self.scale:
+            # style intensity: each example's excursions about its own mean scaled by up to 1 + scale
+            f = torch.from_numpy(np.exp(np.log1p(self.scale) * rng.uniform(-1, 1, (len(n), 1, 1)))).float()
+            keep = torch.arange(pos.shape[1])[None, :, None] < pl[:, None, None]
+            mean = (pos * keep).sum(1, keepdim=True) / pl[:, None, None]
+            pos = mean + f * (pos - mean)
+        if self.noise:
+            pos = pos + self.noise * torch.from_numpy(rng.standard_normal(pos.shape)).float()
+        # negatives: uniform over every drawable window
+        draw = rng.integers(0, self._cum[-1], self.n_negatives)
+        j = np.searchsorted(self._cum, draw, side="right")
+        stream, start, length, count = self._items[j].T
+        start = start + draw - (self._cum[j] - count)
+        item = {"pos": pos, "pos_len": pl, "neg_stream": torch.from_numpy(stream),
+                "neg_start": torch.from_numpy(start), "neg_len": torch.from_numpy(length)}
+        if self.hard:
+            pick = rng.permutation(len(self.hard))[: self.n_hard]
+            hard = [self.hard[p] for p in pick]
+            hl = torch.tensor([len(h) for h in hard])
+            item["hard"] = nn.utils.rnn.pad_sequence(hard, batch_first=True)
+            item["hard_len"] = hl
+        return item
+
+
+# --------------------------------------------------------------------------------------------
+# the Lightning module
+
+
+def _loo_mean(sim: torch.Tensor) -> torch.Tensor:
+    """(E, E) similarities → (E,) mean over the others (leave-one-out)."""
+    e = sim.shape[0]
+    return (sim.sum(1) - sim.diagonal()) / (e - 1)
+
+
+try:
+    import lightning as L
+
+    _Base = L.LightningModule
+except ImportError:  # pragma: no cover - lightning is a dependency; keep the encoder importable
+    L, _Base = None, nn.Module
+
+
+class EncoderTraining(_Base):
+    """InfoNCE through soft DTAK: for every example, its leave-one-out score (mean soft DTAK
+    against the other examples) must beat the scores (mean soft DTAK against the examples) of the
+    batch's negatives, at temperature ``temperature``.
+
+    Args:
+        encoder: the :class:`FrameEncoder` being trained.
+        streams: the streams the batches' negative windows index (see :class:`ContrastiveBatches`).
+        sigma, gamma: the soft-DTAK kernel width (on the embeddings) and soft-max temperature.
+        temperature: InfoNCE temperature on the scores (which lie in about [0, 1]).
+        lr, weight_decay: AdamW settings.
+
+    ``history`` records ``(loss, mean positive score, mean negative score)`` per step.
+    """
+
+    def __init__(self, encoder: FrameEncoder, streams: Sequence[torch.Tensor], sigma: float = DEFAULT_SIGMA,
+                 gamma: float = 0.05, temperature: float = 0.05, lr: float = 3e-3, weight_decay: float = 1e-4):
+        super().__init__()
+        self.encoder = encoder
+        self.streams = [s.detach().float() for s in streams]
+        self.sigma, self.gamma, self.temperature = sigma, gamma, temperature
+        self.lr, self.weight_decay = lr, weight_decay
+        self.history: list[tuple[float, float, float]] = []
+
+    def scores(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(E,)`` positive (leave-one-out) and ``(N,)`` negative scores of a batch."""
+        zp = self.encoder(batch["pos"], batch["pos_len"])
+        pos = _loo_mean(soft_cdist_dtak(zp, zp, self.sigma, self.gamma, batch["pos_len"], batch["pos_len"]))
+        negs, lens = [], []
+        for k in batch["neg_stream"].unique().tolist():
+            sel = batch["neg_stream"] == k
+            stream = self.streams[k].to(self.device)
+            z = self.encoder.encode_windows(stream, batch["neg_start"][sel], batch["neg_len"][sel])
+            negs += list(z)
+            lens.append(batch["neg_len"][sel])
+        lens = torch.cat(lens)
+        zn = nn.utils.rnn.pad_sequence([z for z in negs], batch_first=True)[:, : int(lens.max())]
+        neg = soft_cdist_dtak(zn, zp, self.sigma, self.gamma, lens, batch["pos_len"]).mean(1)
+        if "hard" in batch:
+            zh = self.encoder(batch["hard"], batch["hard_len"])
+            hard = soft_cdist_dtak(zh, zp, self.sigma, self.gamma, batch["hard_len"], batch["pos_len"]).mean(1)
+            neg = torch.cat([neg, hard])
+        return pos, neg
+
+    def loss(self, pos: torch.Tensor, neg: torch.Tensor) -> torch.Tensor:
+        logits = torch.cat([pos[:, None], neg[None, :].expand(len(pos), -1)], 1) / self.temperature
+        return F.cross_entropy(logits, torch.zeros(len(pos), dtype=torch.long, device=logits.device))
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        pos, neg = self.scores(batch)
+        loss = self.loss(pos, neg)
+        self.history.append((float(loss.detach()), float(pos.detach().mean()), float(neg.detach().mean())))
+        self.log_dict({"loss": loss, "pos": pos.mean(), "neg": neg.mean()}, prog_bar=True, batch_size=len(pos))
+        return loss
+
+    def configure_optimizers(self):
+        return torch.optim.AdamW(self.encoder.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+
+
+@contextlib.contextmanager
+def _quiet_lightning():
+    """Silence Lightning's banner lines and its advice about data-loader workers (a batch is
+    generated in microseconds; the soft DTAK dominates)."""
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "lightning")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.WARNING)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+        # Lightning 2.6 against torch 2.13 (its own internals, nothing to act on here)
+        warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")
+        try:
+            yield
+        finally:
+            for lg, lv in zip(loggers, levels):
+                lg.setLevel(lv)
+
+
+@contextlib.contextmanager
+def _threads(n: int | None):
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, streams: Sequence[torch.Tensor], *,
+                  windows: Sequence[torch.Tensor] | None = None, hard_negatives: Sequence[torch.Tensor] = (),
+                  dim: int = 12, hidden: int = 64, kernel_size: int = 5, layers: int = 2, steps: int = 300,
+                  n_negatives: int = 32, n_hard: int = 16, crop: float = 0.1, scale: float = 0.0,
+                  noise: float = 0.0, sigma: float = DEFAULT_SIGMA,
+                  gamma: float = 0.05, temperature: float = 0.05, lr: float = 3e-3, weight_decay: float = 1e-4,
+                  seed: int = 0, progress: bool = True, accelerator: str = "cpu", num_threads: int | None = 1,
+                  return_module: bool = False) -> FrameEncoder | tuple[FrameEncoder, EncoderTraining]:
+    """Train a :class:`FrameEncoder` from the examples and random windows of ``streams``.
+
+    Runs a Lightning ``Trainer`` for ``steps`` steps (one :class:`ContrastiveBatches` batch each),
+    with ``lightning.seed_everything(seed)``: the same arguments give the same weights.
+
+    Args:
+        examples: ``(E, L, D)`` padded example frames (e.g. ``GestureRetriever.example_frames_``);
+            example_lengths: ``(E,)`` or None.
+        streams: the sequences negatives are cut from (e.g. the reduced streams of the searched
+            sessions).
+        windows, hard_negatives, n_negatives, n_hard, crop, scale, noise: see :class:`ContrastiveBatches`.
+        dim, hidden, kernel_size, layers: see :class:`FrameEncoder`.
+        sigma, gamma, temperature, lr, weight_decay: see :class:`EncoderTraining`.
+        progress: Lightning's progress bar (loss, mean positive and negative score).
+        accelerator: Lightning's accelerator (``"cpu"``; ``"gpu"`` works too).
+        num_threads: torch's intra-op threads during training (restored afterwards); None keeps
+            the current setting. The default 1 is deliberate: every op here is small (a wavefront
+            step, a convolution over a few thousand frames), and waking more threads for it cost
+            10x more than the work on a shared 2-core machine.
+        return_module: also return the :class:`EncoderTraining` (its ``history``).
+
+    Returns:
+        the trained encoder in eval mode (and the training module).
+    """
+    if L is None:  # pragma: no cover
+        raise ImportError("train_encoder needs lightning (pip install lightning)")
+    with _quiet_lightning(), _threads(num_threads):
+        L.seed_everything(seed, verbose=False)
+        encoder = FrameEncoder(examples.shape[2], dim=dim, hidden=hidden, kernel_size=kernel_size, layers=layers)
+        data = ContrastiveBatches(examples, example_lengths, streams, steps, n_negatives=n_negatives, windows=windows,
+                                  hard_negatives=hard_negatives, n_hard=n_hard, crop=crop, scale=scale, noise=noise,
+                                  seed=seed)
+        module = EncoderTraining(encoder, data.streams, sigma=sigma, gamma=gamma, temperature=temperature, lr=lr,
+                                 weight_decay=weight_decay)
+        trainer = L.Trainer(max_steps=steps, max_epochs=1, accelerator=accelerator, devices=1, logger=False,
+                            enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=progress,
+                            num_sanity_val_steps=0)
+        loader = torch.utils.data.DataLoader(data, batch_size=None, shuffle=False)
+        trainer.fit(module, loader)
+    encoder = module.encoder.cpu().eval()
+    return (encoder, module) if return_module else encoder
+
+
+# --------------------------------------------------------------------------------------------
+# inference
+
+
+class EncodedAligner(nn.Module):
+    """Hard DTAK on encoded frames: a drop-in for :class:`~torchgesture.dtak.MultiScaleDTAK`.
+
+    ``forward(stream, starts, lengths, examples, example_lengths=None)`` encodes the stream (once,
+    whole) and the examples (each alone), then runs :func:`~torchgesture.dtak.multiscale_dtak`
+    with ``sigma`` (the encoder's training width by default). Outputs have the stream's dtype.
+
+    >>> enc = FrameEncoder(3, dim=4)
+    >>> EncodedAligner(enc)(torch.zeros(10, 3), torch.arange(4), torch.tensor([3, 5]), torch.zeros(2, 4, 3)).shape
+    torch.Size([4, 2, 2])
+    """
+
+    def __init__(self, encoder: FrameEncoder, sigma: float = DEFAULT_SIGMA, backend: str = "auto"):
+        super().__init__()
+        if not isinstance(encoder, FrameEncoder):
+            raise ValueError(f"encoder must be a FrameEncoder, got {type(encoder).__name__}")
+        if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+        self.encoder, self.sigma, self.backend = encoder.eval(), float(sigma), backend
+
+    @torch.no_grad()
+    def encode(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Encoded frames in ``x``'s dtype (``(T, D)`` or padded ``(N, T, D)``)."""
+        return self.encoder(x, lengths).to(x.dtype)
+
+    def forward(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor, examples: torch.Tensor,
+                example_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        return multiscale_dtak(self.encode(stream), starts, lengths, self.encode(examples, example_lengths),
+                               example_lengths, self.sigma, backend=self.backend)
+
+    def pairwise(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
+                 y_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`~torchgesture.dtak.cdist_dtak` of encoded padded batches → ``(N, M)``."""
+        return cdist_dtak(self.encode(x, x_lengths), self.encode(y, y_lengths), self.sigma, x_lengths, y_lengths,
+                          backend=self.backend)
+
+    def extra_repr(self) -> str:
+        return f"sigma={self.sigma:g}, backend={self.backend!r}"
+
+
+def attach_encoder(retriever, encoder: FrameEncoder, sigma: float | str = DEFAULT_SIGMA, backend: str = "auto"):
+    """Make a fitted :class:`~torchgesture.retrieval.GestureRetriever` score with
+    :class:`EncodedAligner` (call it right after ``fit``, before any session is scored: scores
+    are cached per session).
+
+    Args:
+        retriever: the fitted retriever.
+        encoder: the trained :class:`FrameEncoder`.
+        sigma: the kernel width on the embeddings, or the name of an
+            :func:`~torchgesture.dtak.adaptive_sigma` rule (``"median"``, ...) applied to the
+            encoded examples (times the retriever's ``sigma_factor``), as the plain retriever
+            does on raw angles.
+        backend: the DTAK backend.
+
+    Sets ``aligner_``, ``sigma_``, and recomputes ``loo_scores_`` and ``default_threshold_`` in the
+    encoded space (``retrieval.loo_scores`` calls ``cdist_dtak`` on raw frames). The reducer,
+    segmenter and prefilter are unchanged. Returns the retriever.
+    """
+    if not hasattr(retriever, "example_frames_"):
+        raise RuntimeError("attach_encoder needs a fitted GestureRetriever; call fit(...) first")
+    aligner = EncodedAligner(encoder, DEFAULT_SIGMA, backend)
+    encoded = aligner.encode(retriever.example_frames_, retriever.example_lengths_)
+    if isinstance(sigma, str):
+        sigma = adaptive_sigma(encoded, retriever.example_lengths_, rule=sigma, factor=retriever.sigma_factor)
+    aligner = EncodedAligner(encoder, sigma, backend)
+    retriever.aligner_ = aligner
+    retriever.sigma_ = aligner.sigma
+    # retrieval.loo_scores takes sigma and backend from the aligner and DTAK's frames as given
+    retriever.loo_scores_ = loo_scores(encoded, retriever.example_lengths_, aligner)
+    retriever.default_threshold_ = float(torch.quantile(retriever.loo_scores_, retriever.default_quantile))
+    return retriever
