@@ -20,44 +20,15 @@ examples:
 from __future__ import annotations
 
 import argparse
-import math
+
+from ._args import count, positive, positive_int
 
 NAME = "analyze"
 HELP = "relate detected gestures to discourse functions (plots, permutation tests, HTML report)"
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def _alpha(text: str) -> float:
-    value = _positive(text)
+    value = positive(text)
     if value >= 1:
         raise argparse.ArgumentTypeError(f"expected a level in (0, 1), got {text!r}")
     return value
@@ -72,17 +43,17 @@ def add_arguments(parser) -> None:
                              "(default: discourse)")
     parser.add_argument("--out", required=True, help="output directory (created)")
     parser.add_argument("--truth", help="ground-truth gesture spans, for Table-2-style precision and recall")
-    parser.add_argument("--permutations", type=_positive_int, default=1000,
+    parser.add_argument("--permutations", type=positive_int, default=1000,
                         help="permutations of the association tests (default 1000)")
     parser.add_argument("--null", choices=("shift", "labels"), default="shift",
                         help="permutation scheme: circularly shift each session's gestures (default) or shuffle "
                              "the discourse labels among each session's spans")
-    parser.add_argument("--seed", type=_count, default=0, help="seed of the permutations (default 0)")
-    parser.add_argument("--fps", type=_positive, default=100.0, help="analysis frame rate in Hz (default 100)")
+    parser.add_argument("--seed", type=count, default=0, help="seed of the permutations (default 0)")
+    parser.add_argument("--fps", type=positive, default=100.0, help="analysis frame rate in Hz (default 100)")
     parser.add_argument("--alpha", type=_alpha, default=0.05, help="significance level of the marked cells (default 0.05)")
     parser.add_argument("--regions", nargs="+", choices=("head", "hands"), default=["head", "hands"],
                         help="regions to analyse (default: head hands)")
-    parser.add_argument("--thumbnails", type=_count, default=1,
+    parser.add_argument("--thumbnails", type=count, default=1,
                         help="contact sheets of the N best detections per gesture (default 1; 0: none)")
     parser.add_argument("--title", default=None, help="report title (default: from the corpus name)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")

@@ -9,47 +9,27 @@ example:
 """
 from __future__ import annotations
 
-import argparse
-import math
 import sys
+
+from ._args import count, positive
 
 NAME = "make-corpus"
 HELP = "write a synthetic corpus (motion, speech, gesture and discourse ground truth)"
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("out_dir", help="output directory (created; must be empty unless --overwrite)")
-    parser.add_argument("--minutes", type=_positive, default=10.0, help="total length in minutes (default 10)")
-    parser.add_argument("--seed", type=_count, default=0, help="random seed (default 0)")
-    parser.add_argument("--fps", type=_positive, default=30.0, help="motion frame rate (default 30; the paper's is 120)")
-    parser.add_argument("--session-minutes", type=_positive, default=1.5,
+    parser.add_argument("--minutes", type=positive, default=10.0, help="total length in minutes (default 10)")
+    parser.add_argument("--seed", type=count, default=0, help="random seed (default 0)")
+    parser.add_argument("--fps", type=positive, default=30.0, help="motion frame rate (default 30; the paper's is 120)")
+    parser.add_argument("--session-minutes", type=positive, default=1.5,
                         help="mean session length in minutes; each is drawn within ±33%% (default 1.5)")
     parser.add_argument("--relation-strength", type=float, default=1.0,
                         help="exponent of the planted gesture/discourse relation; 0 = none (default 1)")
-    parser.add_argument("--sample-rate", type=_count, default=16000, help="audio sample rate in Hz (default 16000)")
-    parser.add_argument("--f0-range", type=_positive, nargs=2, default=(90.0, 160.0), metavar=("LOW", "HIGH"),
+    parser.add_argument("--sample-rate", type=count, default=16000, help="audio sample rate in Hz (default 16000)")
+    parser.add_argument("--f0-range", type=positive, nargs=2, default=(90.0, 160.0), metavar=("LOW", "HIGH"),
                         help="F0 range of the voice in Hz (default 90 160)")
-    parser.add_argument("--examples-per-gesture", type=_count, default=8,
+    parser.add_argument("--examples-per-gesture", type=count, default=8,
                         help="example clips per gesture in examples.csv (default 8)")
     parser.add_argument("--overwrite", action="store_true", help="replace a corpus already in OUT_DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -11,21 +11,11 @@ example:
 """
 from __future__ import annotations
 
-import argparse
-import math
+
+from ._args import non_negative
 
 NAME = "synthesize"
 HELP = "drive head or hand motion from a speech recording with a trained DBN or generator"
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
-    return value
 
 
 def add_arguments(parser) -> None:
@@ -40,7 +30,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--method", choices=("mmse", "viterbi"), default=None,
                         help="DBN only: posterior-mean motion (mmse, the default) or the motion of the Viterbi "
                              "state path")
-    parser.add_argument("--smoothing", type=_non_negative, default=0.1,
+    parser.add_argument("--smoothing", type=non_negative, default=0.1,
                         help="slerp smoothing time constant in seconds, 0 = off (default 0.1)")
     parser.add_argument("--reference", default=None, help="BVH whose skeleton a .bvh output uses")
 

@@ -12,32 +12,12 @@ example:
 """
 from __future__ import annotations
 
-import argparse
-import math
+
+from ._args import non_negative, positive_int
 
 
 NAME = "train-dbn"
 HELP = "train the gesture-constrained DBN (speech -> head or hands) on retrieved gestures"
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
-    return value
 
 
 def add_arguments(parser) -> None:
@@ -49,12 +29,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--labels", nargs="+", default=None, metavar="LABEL",
                         help="only these detection labels become constraint values (default: all)")
     parser.add_argument("--out", required=True, help="model file to write (.pt)")
-    parser.add_argument("--states", type=_positive_int, default=16, help="hidden states (default 16, as the paper)")
+    parser.add_argument("--states", type=positive_int, default=16, help="hidden states (default 16, as the paper)")
     parser.add_argument("--covariance", choices=("full", "diag"), default="full", help="emission covariances (default full)")
-    parser.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default 100)")
+    parser.add_argument("--max-iter", type=positive_int, default=100, help="EM iterations at most (default 100)")
     parser.add_argument("--tol", type=float, default=1e-4,
                         help="stop when the log-likelihood per frame improves by less (default 1e-4)")
-    parser.add_argument("--reg-covar", type=_non_negative, default=1e-6, help="covariance ridge (default 1e-6)")
+    parser.add_argument("--reg-covar", type=non_negative, default=1e-6, help="covariance ridge (default 1e-6)")
     parser.add_argument("--seed", type=int, default=0, help="k-means initialisation seed (default 0)")
     parser.add_argument("--fps", type=float, default=None,
                         help="frame rate of the model (default: the first session's; others are resampled)")

@@ -12,26 +12,16 @@ example:
 from __future__ import annotations
 
 import argparse
-import math
 
-from .train_dbn import _non_negative, _positive_int
+from ._args import non_negative, positive, positive_int
+
 
 NAME = "train-generator"
 HELP = "train a learned motion generator (a GRU) on retrieved gestures, with Lightning"
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
 def _fraction(text: str) -> float:
-    value = _non_negative(text)
+    value = non_negative(text)
     if value >= 1:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
     return value
@@ -47,22 +37,22 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="model file to write (.pt)")
     parser.add_argument("--labels", nargs="+", default=None, metavar="LABEL",
                         help="only these detection labels become constraint values (default: all)")
-    parser.add_argument("--hidden", type=_positive_int, default=64, help="GRU hidden size (default 64)")
-    parser.add_argument("--layers", type=_positive_int, default=1, help="GRU layers (default 1)")
-    parser.add_argument("--epochs", type=_positive_int, default=100, help="epochs at most (default 100)")
-    parser.add_argument("--patience", type=_positive_int, default=10,
+    parser.add_argument("--hidden", type=positive_int, default=64, help="GRU hidden size (default 64)")
+    parser.add_argument("--layers", type=positive_int, default=1, help="GRU layers (default 1)")
+    parser.add_argument("--epochs", type=positive_int, default=100, help="epochs at most (default 100)")
+    parser.add_argument("--patience", type=positive_int, default=10,
                         help="stop after this many epochs without a better validation loss (default 10)")
-    parser.add_argument("--chunk-seconds", type=_positive, default=4.0, help="training chunk length (default 4 s)")
-    parser.add_argument("--batch-size", type=_positive_int, default=16, help="chunks per batch (default 16)")
-    parser.add_argument("--lr", type=_positive, default=3e-3, help="AdamW learning rate (default 3e-3)")
-    parser.add_argument("--velocity-weight", type=_non_negative, default=1.0,
+    parser.add_argument("--chunk-seconds", type=positive, default=4.0, help="training chunk length (default 4 s)")
+    parser.add_argument("--batch-size", type=positive_int, default=16, help="chunks per batch (default 16)")
+    parser.add_argument("--lr", type=positive, default=3e-3, help="AdamW learning rate (default 3e-3)")
+    parser.add_argument("--velocity-weight", type=non_negative, default=1.0,
                         help="weight of the velocity term of the loss (default 1)")
     parser.add_argument("--val-fraction", type=_fraction, default=0.2,
                         help="share of the speaking runs held out for early stopping (default 0.2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
     parser.add_argument("--checkpoint-dir", default=None, help="keep Lightning checkpoints and a CSV log here")
     parser.add_argument("--accelerator", default="cpu", help="lightning accelerator (default cpu; e.g. gpu, auto)")
-    parser.add_argument("--fps", type=_positive, default=None,
+    parser.add_argument("--fps", type=positive, default=None,
                         help="frame rate of the model (default: the first session's; others are resampled)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
