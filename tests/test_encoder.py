@@ -135,7 +135,7 @@ def test_save_load_roundtrip(tmp_path: Path):
     with pytest.raises(FormatError, match="bad.pt"):
         FrameEncoder.load(tmp_path / "bad.pt")
     torch.save({"something": 1}, tmp_path / "other.pt")
-    with pytest.raises(FormatError, match="format tag"):
+    with pytest.raises(FormatError, match="not a torchgesture.FrameEncoder model"):
         FrameEncoder.load(tmp_path / "other.pt")
 
 

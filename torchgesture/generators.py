@@ -23,6 +23,7 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from .errors import FormatError, TorchGestureError
+from .io.checkpoint import load_checkpoint
 from .io.spans import Span
 
 __all__ = ["GENERATOR_FORMATS", "MotionGenerator", "TrainingSequences", "frame_constraints", "load_generator",
@@ -91,13 +92,7 @@ def load_generator(path: str | os.PathLike) -> MotionGenerator:
     'ConstrainedDBN'
     """
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(path, "no such file")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # pickle/zip errors of every kind
-        raise FormatError(path, f"not a torch file: {err}") from err
-    kind = payload.get("format") if isinstance(payload, dict) else None
+    kind = load_checkpoint(path).get("format")
     if kind not in GENERATOR_FORMATS:
         raise FormatError(path, f"not a saved motion generator (format {kind!r}; known: {', '.join(GENERATOR_FORMATS)})")
     module, name = GENERATOR_FORMATS[kind].split(":")

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 
 from ..errors import FormatError
+from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
 from .inference import (
     forward_backward,
@@ -672,15 +672,7 @@ class ConstrainedDBN:
             "fit": {"history": list(self.history_), "n_iter": getattr(self, "n_iter_", 0),
                     "converged": getattr(self, "converged_", False)},
         }
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(payload, f)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        save_checkpoint(path, payload)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> ConstrainedDBN:
@@ -690,16 +682,7 @@ class ConstrainedDBN:
             FormatError: not such a file, or an incompatible version.
         """
         path = Path(path)
-        if not path.is_file():
-            raise FormatError(path, "no such file")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # pickle/zip errors of every kind
-            raise FormatError(path, f"not a torch file: {err}") from err
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            raise FormatError(path, f"not a {_FORMAT} model")
-        if payload.get("version") != _VERSION:
-            raise FormatError(path, f"model version {payload.get('version')} is not supported (expected {_VERSION})")
+        payload = load_checkpoint(path, _FORMAT, _VERSION)
         config = payload["config"]
         norm = None
         if payload["motion_norm"] is not None:

@@ -26,7 +26,6 @@ import contextlib
 import logging
 import math
 import os
-import pickle
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,6 +37,7 @@ from torch.nn import functional as F
 
 from ..dtak import adaptive_sigma, cdist_dtak, multiscale_dtak
 from ..errors import FormatError
+from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..retrieval import loo_scores
 from ..soft_dtak import soft_cdist_dtak
 
@@ -166,12 +166,8 @@ class FrameEncoder(nn.Module):
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the configuration and weights (temp file + ``os.replace``)."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save({"format": "torchgesture.FrameEncoder", "config": self.config,
-                    "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()}}, tmp)
-        os.replace(tmp, path)
-        return path
+        return save_checkpoint(path, {"format": "torchgesture.FrameEncoder", "config": self.config,
+                                      "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()}})
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location="cpu") -> FrameEncoder:
@@ -180,13 +176,8 @@ class FrameEncoder(nn.Module):
         Raises:
             FormatError: not a FrameEncoder file, or weights that do not fit the configuration.
         """
-        try:
-            blob = torch.load(path, map_location=map_location, weights_only=True)
-        except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as err:
-            raise FormatError(path, f"cannot read a FrameEncoder: {err}") from None
-        if not isinstance(blob, dict) or blob.get("format") != "torchgesture.FrameEncoder":
-            raise FormatError(path, "not a torchgesture FrameEncoder file (missing format tag)")
-        enc = cls(**blob["config"])
+        blob = load_checkpoint(path, "torchgesture.FrameEncoder")
+        enc = cls(**blob["config"]).to(map_location)
         try:
             enc.load_state_dict(blob["state_dict"])
         except RuntimeError as err:

@@ -36,6 +36,7 @@ import torch
 from torch import nn
 
 from ..errors import FormatError
+from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
 
 __all__ = ["GRUGestureModel", "GestureDataModule", "GRUGenerator", "masked_losses"]
@@ -556,15 +557,7 @@ class GRUGenerator:
             "motion_norm": {"mean": self.motion_norm_.mean_.clone(), "std": self.motion_norm_.std_.clone()},
             "fit": {"history": list(self.history_), "n_epochs": int(getattr(self, "n_epochs_", 0))},
         }
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(payload, f)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        save_checkpoint(path, payload)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> GRUGenerator:
@@ -574,16 +567,7 @@ class GRUGenerator:
             FormatError: not such a file, or an incompatible version.
         """
         path = Path(path)
-        if not path.is_file():
-            raise FormatError(path, "no such file")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # pickle/zip errors of every kind
-            raise FormatError(path, f"not a torch file: {err}") from err
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            raise FormatError(path, f"not a {_FORMAT} model")
-        if payload.get("version") != _VERSION:
-            raise FormatError(path, f"model version {payload.get('version')} is not supported (expected {_VERSION})")
+        payload = load_checkpoint(path, _FORMAT, _VERSION)
         model = cls(**payload["config"])
         c, dims = payload["config"], payload["dims"]
         module = GRUGestureModel(c["n_constraints"], dims["motion"], dims["speech"], c["hidden_size"], c["num_layers"],
