@@ -417,10 +417,7 @@ def render_video(out: str | os.PathLike, motions: Sequence, audio: str | os.Path
     fps, n_frames, regions = prepare_motions(motions, fps)
     if n_frames == 0:
         raise ValueError("the motion has no frames")
-    spans = read_csv(labels) if isinstance(labels, (str, os.PathLike)) else list(labels or [])
-    names = [m.name for m in motions]
-    per_panel = [frame_labels(s, fps, n_frames) for s in _spans_for(spans, names)]
-    titles = list(titles) if titles is not None else names
+    per_panel, titles = _panel_labels(motions, labels, titles, fps, n_frames)
     width, height = (int(s) for s in size)
     with Renderer(size=(width, height), **(renderer_options or {})) as renderer, \
             VideoWriter(out, fps, (width * len(motions), height), audio=audio, crf=crf, preset=preset) as writer, \
@@ -434,6 +431,14 @@ def render_video(out: str | os.PathLike, motions: Sequence, audio: str | os.Path
             writer.write(panels[0] if len(panels) == 1 else np.concatenate(panels, axis=1))
             bar.update(1)
     return Path(out)
+
+
+def _panel_labels(motions: Sequence, labels, titles, fps: float, n_frames: int) -> tuple[list, list[str]]:
+    """Per panel: the label active at each frame (from a detections CSV or spans) and its title."""
+    spans = read_csv(labels) if isinstance(labels, (str, os.PathLike)) else list(labels or [])
+    names = [m.name for m in motions]
+    per_panel = [frame_labels(s, fps, n_frames) for s in _spans_for(spans, names)]
+    return per_panel, list(titles) if titles is not None else names
 
 
 def contact_sheet(out: str | os.PathLike, motions: Sequence, grid: tuple[int, int] = (4, 3),
@@ -462,10 +467,7 @@ def contact_sheet(out: str | os.PathLike, motions: Sequence, grid: tuple[int, in
     fps, n_frames, regions = prepare_motions(motions, fps)
     if n_frames == 0:
         raise ValueError("the motion has no frames")
-    spans = read_csv(labels) if isinstance(labels, (str, os.PathLike)) else list(labels or [])
-    names = [m.name for m in motions]
-    per_panel = [frame_labels(s, fps, n_frames) for s in _spans_for(spans, names)]
-    titles = list(titles) if titles is not None else names
+    per_panel, titles = _panel_labels(motions, labels, titles, fps, n_frames)
     count = cols * rows
     picks = np.unique(np.round(np.linspace(0, n_frames - 1, count)).astype(int)) if n_frames > 1 else np.zeros(1, int)
     width, height = (int(s) for s in size)

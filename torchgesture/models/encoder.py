@@ -40,6 +40,7 @@ from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..retrieval import loo_scores
 from ..soft_dtak import soft_cdist_dtak
+from ._runtime import torch_threads
 
 __all__ = [
     "DEFAULT_SIGMA",
@@ -391,17 +392,6 @@ def _quiet_lightning():
                 lg.setLevel(lv)
 
 
-@contextlib.contextmanager
-def _threads(n: int | None):
-    before = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, streams: Sequence[torch.Tensor], *,
                   windows: Sequence[torch.Tensor] | None = None, hard_negatives: Sequence[torch.Tensor] = (),
                   dim: int = 12, hidden: int = 64, kernel_size: int = 5, layers: int = 2, steps: int = 300,
@@ -436,7 +426,7 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
     """
     if L is None:  # pragma: no cover
         raise ImportError("train_encoder needs lightning (pip install lightning)")
-    with _quiet_lightning(), _threads(num_threads):
+    with _quiet_lightning(), torch_threads(num_threads):
         L.seed_everything(seed, verbose=False)
         encoder = FrameEncoder(examples.shape[2], dim=dim, hidden=hidden, kernel_size=kernel_size, layers=layers)
         data = ContrastiveBatches(examples, example_lengths, streams, steps, n_negatives=n_negatives, windows=windows,

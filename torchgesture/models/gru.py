@@ -38,6 +38,7 @@ from torch import nn
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
+from ._runtime import torch_threads
 
 __all__ = ["GRUGestureModel", "GestureDataModule", "GRUGenerator", "masked_losses"]
 
@@ -227,18 +228,6 @@ class GestureDataModule(L.LightningDataModule):
         if self.val_set is None:
             return []
         return torch.utils.data.DataLoader(self.val_set, batch_size=self.batch_size, collate_fn=_collate)
-
-
-@contextlib.contextmanager
-def _threads(n: int | None):
-    """Run with ``n`` torch intra-op threads (``None``: leave as is), then restore."""
-    before = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 @contextlib.contextmanager
@@ -446,7 +435,7 @@ class GRUGenerator:
         data = GestureDataModule(zs, zm, constraint, self.chunk_frames, self.batch_size, self.val_fraction, val,
                                  self.seed)
 
-        with _quiet_and_isolated(self.verbose), _threads(self._cpu_threads), \
+        with _quiet_and_isolated(self.verbose), torch_threads(self._cpu_threads), \
                 tempfile.TemporaryDirectory(prefix="torchgesture-gru-") as tmp:
             L.seed_everything(self.seed, workers=True, verbose=False)
             module = GRUGestureModel(self.n_constraints, zm[0].shape[1], zs[0].shape[1], self.hidden_size,
@@ -527,7 +516,7 @@ class GRUGenerator:
         result = []
         for s, c, m in zip(s_list, c_list, sp_list):
             z = torch.zeros(s.shape[0], dm)  # z = 0 is the mean training posture
-            with _threads(self.num_threads):
+            with torch_threads(self.num_threads):
                 for a, b in speaking_runs(m):
                     z[a:b] = self.predict_z(s[a:b], c[a:b])
             out = self.motion_norm_.inverse_transform(z)
