@@ -6,7 +6,7 @@ DEMO   ?= results/demo
 # -n: pytest-xdist workers (CI has 2 cores)
 JOBS   ?= 2
 
-.PHONY: demo test docs bench clean
+.PHONY: demo test docs bench results clean
 
 $(STAMP):
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -29,9 +29,15 @@ test: $(STAMP)
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir build/site
 
+# the speed benchmarks of docs/benchmarks.md (peers installed by the bench extra)
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]'
-	$(PY) benchmarks/run_all.py
+	for b in dtak em search_hour render; do $(PY) benchmarks/$$b.py || exit 1; done
+
+# regenerate docs/results.md and its figures (long: every results script in turn)
+results: $(STAMP)
+	$(PY) -m pip install -q -e '.[bench]'
+	$(PY) benchmarks/results.py
 
 clean:
 	rm -rf $(VENV) build results .pytest_cache

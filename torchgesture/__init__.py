@@ -2,32 +2,50 @@
 discourse functions, and synthesize them from speech with a gesture-constrained DBN.
 
 The plain functions live in :mod:`torchgesture.functional`; the modules and estimators are
-exported here.
+exported here. Both namespaces import their submodules on first use, so ``import torchgesture``
+costs nothing until a name is used.
+
+>>> import torchgesture
+>>> torchgesture.GestureRetriever.__module__
+'torchgesture.retrieval'
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+from ._lazy import lazy_exports
+
 __version__ = "0.1.0"
 
-from .dbn import ConstrainedDBN, SlerpSmooth
-from .dtak import DTAK, MultiScaleDTAK
-from .errors import FormatError, TorchGestureError
-from .features import ZNorm, resample
-from .generators import MotionGenerator, load_generator
-from .io import Corpus, Session, Span, read_motion
-from .io.bvh import ForwardKinematics
-from .prefilter import OneClassPrefilter, Prefilter
-from .reduce import Reduction, TemporalReducer
-from .retrieval import GestureRetriever
-from .segment import MultiScaleSegmenter, Segmentation
-from .soft_dtak import SoftDTAK
-from .speech import Prosody, ProsodyFeatures
+_EXPORTS = {
+    "ConstrainedDBN": ".dbn", "SlerpSmooth": ".dbn",
+    "DTAK": ".dtak", "MultiScaleDTAK": ".dtak",
+    "FormatError": ".errors", "TorchGestureError": ".errors",
+    "ZNorm": ".features", "resample": ".features",
+    "MotionGenerator": ".generators", "load_generator": ".generators",
+    "Corpus": ".io", "Session": ".io", "Span": ".io", "read_motion": ".io",
+    "ForwardKinematics": ".io.bvh",
+    "OneClassPrefilter": ".prefilter", "Prefilter": ".prefilter",
+    "Reduction": ".reduce", "TemporalReducer": ".reduce",
+    "GestureRetriever": ".retrieval",
+    "MultiScaleSegmenter": ".segment", "Segmentation": ".segment",
+    "SoftDTAK": ".soft_dtak",
+    "Prosody": ".speech", "ProsodyFeatures": ".speech",
+}
+__all__ = ["__version__", *_EXPORTS]
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
 
-__all__ = [
-    "__version__",
-    "FormatError", "TorchGestureError",
-    "ZNorm", "resample",
-    "Corpus", "Session", "Span", "read_motion", "ForwardKinematics",
-    "TemporalReducer", "Reduction", "MultiScaleSegmenter", "Segmentation", "OneClassPrefilter", "Prefilter", "GestureRetriever",
-    "DTAK", "MultiScaleDTAK", "SoftDTAK",
-    "ConstrainedDBN", "SlerpSmooth", "MotionGenerator", "load_generator", "Prosody", "ProsodyFeatures",
-]
+if TYPE_CHECKING:  # static tools (type checkers, IDEs) see the real imports
+    from .dbn import ConstrainedDBN, SlerpSmooth
+    from .dtak import DTAK, MultiScaleDTAK
+    from .errors import FormatError, TorchGestureError
+    from .features import ZNorm, resample
+    from .generators import MotionGenerator, load_generator
+    from .io import Corpus, Session, Span, read_motion
+    from .io.bvh import ForwardKinematics
+    from .prefilter import OneClassPrefilter, Prefilter
+    from .reduce import Reduction, TemporalReducer
+    from .retrieval import GestureRetriever
+    from .segment import MultiScaleSegmenter, Segmentation
+    from .soft_dtak import SoftDTAK
+    from .speech import Prosody, ProsodyFeatures

@@ -1,33 +1,49 @@
 """The plain functions of torchgesture, re-exported in one namespace (like ``torch.nn.functional``).
 
-Each has a thin ``nn.Module`` twin in the module that defines it.
+Each has a thin ``nn.Module`` twin in the module that defines it. Submodules are imported on
+first use.
+
+>>> import torch
+>>> import torchgesture.functional as F
+>>> x = torch.zeros(5, 3, dtype=torch.float64)
+>>> float(F.dtak(x, x, sigma=1.0))
+1.0
 """
 from __future__ import annotations
 
-from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
-from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
-from .analysis import association_test, benjamini_hochberg, gesture_distribution
-from .evaluate_synthesis import canonical_correlation, velocity_statistics
-from .features import resample
-from .io.bvh import forward_kinematics
-from .io.skeletons import region_features
-from .io.smplx import smplx_region_features
-from .prefilter import prefilter_mask, segment_std
-from .reduce import collapse_runs, lbg_vq, original_span, reduce_span, temporal_reduction
-from .segment import multiscale_segments
-from .soft_dtak import soft_cdist_dtak, soft_dtak, soft_dtak_from_kernel
-from .speech import prosody_features, prosody_from_file
+from typing import TYPE_CHECKING
 
-__all__ = [
-    "resample",
-    "forward_kinematics", "region_features", "smplx_region_features",
-    "lbg_vq", "collapse_runs", "temporal_reduction", "reduce_span", "original_span",
-    "multiscale_segments",
-    "segment_std", "prefilter_mask",
-    "dtak", "cdist_dtak", "multiscale_dtak", "gaussian_frame_kernel", "adaptive_sigma",
-    "soft_dtak", "soft_cdist_dtak", "soft_dtak_from_kernel",
-    "prosody_features", "prosody_from_file",
-    "forward_backward", "viterbi", "gaussian_log_prob", "slerp_smooth",
-    "canonical_correlation", "velocity_statistics",
-    "gesture_distribution", "association_test", "benjamini_hochberg",
-]
+from ._lazy import lazy_exports
+
+_EXPORTS = {
+    "resample": ".features",
+    "forward_kinematics": ".io.bvh", "region_features": ".io.skeletons", "smplx_region_features": ".io.smplx",
+    "lbg_vq": ".reduce", "collapse_runs": ".reduce", "temporal_reduction": ".reduce",
+    "reduce_span": ".reduce", "original_span": ".reduce",
+    "multiscale_segments": ".segment",
+    "segment_std": ".prefilter", "prefilter_mask": ".prefilter",
+    "dtak": ".dtak", "cdist_dtak": ".dtak", "multiscale_dtak": ".dtak",
+    "gaussian_frame_kernel": ".dtak", "adaptive_sigma": ".dtak",
+    "soft_dtak": ".soft_dtak", "soft_cdist_dtak": ".soft_dtak", "soft_dtak_from_kernel": ".soft_dtak",
+    "prosody_features": ".speech", "prosody_from_file": ".speech",
+    "forward_backward": ".dbn", "viterbi": ".dbn", "gaussian_log_prob": ".dbn", "slerp_smooth": ".dbn",
+    "canonical_correlation": ".evaluate_synthesis", "velocity_statistics": ".evaluate_synthesis",
+    "gesture_distribution": ".analysis", "association_test": ".analysis", "benjamini_hochberg": ".analysis",
+}
+__all__ = list(_EXPORTS)
+__getattr__, __dir__ = lazy_exports("torchgesture", _EXPORTS, globals())
+
+if TYPE_CHECKING:
+    from .analysis import association_test, benjamini_hochberg, gesture_distribution
+    from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
+    from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
+    from .evaluate_synthesis import canonical_correlation, velocity_statistics
+    from .features import resample
+    from .io.bvh import forward_kinematics
+    from .io.skeletons import region_features
+    from .io.smplx import smplx_region_features
+    from .prefilter import prefilter_mask, segment_std
+    from .reduce import collapse_runs, lbg_vq, original_span, reduce_span, temporal_reduction
+    from .segment import multiscale_segments
+    from .soft_dtak import soft_cdist_dtak, soft_dtak, soft_dtak_from_kernel
+    from .speech import prosody_features, prosody_from_file
