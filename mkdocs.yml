@@ -43,7 +43,7 @@ nav:
   - Synthetic corpus: synthetic-corpus.md
   - Speech-driven DBN: dbn.md
   - Rendering: rendering.md
-  - Generators and distributed EM: models.md
+  - Generators and scale-out: models.md
   - Learned retrieval: learned-retrieval.md
   - Results: results.md
   - Retrieval vs peers: results-peers.md

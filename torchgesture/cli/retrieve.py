@@ -8,6 +8,11 @@ fewer than three sessions are annotated) on the sessions that ANNOTATIONS.csv na
 it comes from the examples alone. Detections are written as CSV session,start,end,label,score
 (seconds of the original stream), and optionally as ELAN / ANVIL files, one per session.
 
+With --devices N (and/or --num-nodes M) and N x M > 1, or --accelerator gpu, the sessions are
+scored by N x M processes (or GPUs) with Lightning and the threshold is fitted after gathering
+their candidates: the same detections as one process (docs/models.md, "Sharded retrieval").
+Only rank 0 writes.
+
   torchgesture retrieve corpus/ --examples corpus/examples.csv --gesture nod --region head \\
       --tune corpus/truth.csv --out nod.csv
 """
@@ -16,6 +21,8 @@ from __future__ import annotations
 import argparse
 
 NAME = "retrieve"
+#: --strategy values (torchgesture.distributed_retrieval.STRATEGIES, without importing Lightning here)
+STRATEGIES = ("auto", "ddp", "ddp_spawn")
 HELP = "retrieve a gesture from a few examples: reduction, multi-scale windows, one-class SVM, DTAK"
 
 
@@ -41,6 +48,17 @@ def add_arguments(parser) -> None:
                         help="reject segments closer to another gesture's examples (default: off)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    shard = parser.add_argument_group("sharded retrieval (Lightning; see docs/models.md)")
+    shard.add_argument("--devices", type=int, default=1, metavar="N",
+                       help="processes (CPU) or GPUs per node to score the sessions on (default 1: this process)")
+    shard.add_argument("--num-nodes", type=int, default=1, metavar="N", help="nodes (default 1)")
+    shard.add_argument("--accelerator", default="cpu", choices=("cpu", "gpu", "auto"),
+                       help="where each rank scores: cpu (numba DTAK, default) or gpu (torch DTAK; with one "
+                            "device too)")
+    shard.add_argument("--strategy", default="auto", choices=STRATEGIES,
+                       help="how the ranks start: ddp_spawn (from this process), ddp (re-runs this command per "
+                            "rank; joins torchrun/SLURM ranks); auto (default): ddp under torchrun/SLURM/LSF, "
+                            "else ddp_spawn")
 
 
 def _sigma(text: str | None):
@@ -73,6 +91,10 @@ def run(args) -> int:
     from ..retrieval import GestureRetriever, apply_threshold
 
     t0 = time.perf_counter()
+    for flag, value in (("--devices", args.devices), ("--num-nodes", args.num_nodes)):
+        if value < 1:
+            raise FormatError(flag, f"expected a positive integer, got {value}")
+    world = args.devices * args.num_nodes
     corpus = Corpus(args.corpus, profile=args.profile)
     if len(corpus) == 0:
         raise FormatError(corpus.root, "no sessions (no .bvh or .npz files)")
@@ -95,21 +117,43 @@ def run(args) -> int:
         tune = read_csv(args.tune)
     # score every session once (the searched and the annotated ones), under one progress bar
     todo = sessions + sorted({s.session for s in tune or ()} - set(sessions))
-    for name in tqdm(todo, desc=f"scoring {args.gesture}", unit="session", disable=args.quiet):
-        if name in corpus:  # an unknown annotated session is reported by fit_threshold
-            retriever.score_session(name)
-    if tune is not None:
-        retriever.fit_threshold(args.tune)  # the path, so errors name the file
-    threshold = retriever.decision_threshold
-    detections = [d for name in sessions for d in apply_threshold(retriever.candidates(name), threshold)]
+    if world > 1 or args.accelerator == "gpu":  # one GPU too goes through Lightning
+        from ..distributed_retrieval import fit_threshold_gathered, gather_candidates, global_rank
+
+        unknown = sorted(n for n in todo if n not in corpus)
+        if unknown:  # before the launch: the message fit_threshold gives
+            raise FormatError(args.tune, f"annotated session(s) {', '.join(unknown)} not in corpus {corpus.root}")
+        if len(set(todo)) < world:
+            raise FormatError("--devices", f"{len(set(todo))} session(s) to score cannot be shared by {world} ranks "
+                              f"({args.devices} device(s) x {args.num_nodes} node(s)); use fewer")
+        gathered = gather_candidates(retriever, todo, accelerator=args.accelerator, devices=args.devices,
+                                     num_nodes=args.num_nodes, strategy=args.strategy, progress=not args.quiet)
+        if tune is not None:
+            fit_threshold_gathered(retriever, args.tune, gathered)
+        threshold = retriever.decision_threshold
+        detections = [d for name in sessions for d in apply_threshold(gathered[name].candidates, threshold)]
+        if global_rank() != 0:  # every rank holds the same detections; rank 0 writes them
+            return 0
+        minutes = sum(gathered[n].duration for n in sessions) / 60
+        kept = sum(gathered[n].kept_frames for n in sessions) / max(1, sum(gathered[n].n_frames for n in sessions))
+        ranks = f" on {world} ranks"
+    else:
+        for name in tqdm(todo, desc=f"scoring {args.gesture}", unit="session", disable=args.quiet):
+            if name in corpus:  # an unknown annotated session is reported by fit_threshold
+                retriever.score_session(name)
+        if tune is not None:
+            retriever.fit_threshold(args.tune)  # the path, so errors name the file
+        threshold = retriever.decision_threshold
+        detections = [d for name in sessions for d in apply_threshold(retriever.candidates(name), threshold)]
+        minutes = sum(retriever.score_session(n).duration for n in sessions) / 60
+        kept = retriever.kept_fraction(sessions)
+        ranks = ""
     write_detections(args.out, detections, format="csv")
     for directory, fmt in ((args.elan, "eaf"), (args.anvil, "anvil")):
         if directory:
             write_detections(directory, detections, format=fmt)
-    minutes = sum(retriever.score_session(n).duration for n in sessions) / 60
-    kept = retriever.kept_fraction(sessions)
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
           f"contrast {'on' if retriever.contrast and retriever.contrast_labels_ else 'off'}; "
-          f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s; wrote {args.out}")
+          f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0
