@@ -145,6 +145,19 @@ def test_multiscale_chunked_plan_matches_single_chunk(gen, backend, monkeypatch)
     torch.testing.assert_close(whole, chunked, rtol=0, atol=1e-6)
 
 
+def test_torch_serial_restores_the_thread_setting():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with pytest.raises(RuntimeError):
+            with dtak_mod._torch_serial():
+                assert torch.get_num_threads() == 1
+                raise RuntimeError
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_plan_covers_every_segment():
     starts = np.array([0, 2, 3, 50, 51, 200])
     lmax = 10

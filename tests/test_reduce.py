@@ -105,6 +105,71 @@ def test_lbg_bad_parameters(kw):
         lbg_vq(smooth(100), **kw)
 
 
+def _lbg_inputs():
+    g = torch.Generator().manual_seed(0)
+    rows = torch.randn(40, 2, generator=g)
+    return {
+        "smooth": smooth(3000, 3),
+        "noisy 12-D": smooth(2000, 12) + torch.randn(2000, 12, generator=g),
+        "repeated frames": rows[torch.randint(0, 40, (2000,), generator=g)],
+        # a tight blob and a few far outliers: Lloyd empties cells, which are reseeded
+        "outliers": torch.cat([0.01 * torch.randn(1000, 2, generator=g), 10 * torch.randn(5, 2, generator=g) + 50]),
+        "few distinct": rows[:3][torch.randint(0, 3, (500,), generator=g)],
+        "long (several blocks)": smooth(70_000, 2).double(),
+    }
+
+
+@pytest.mark.parametrize("name", list(_lbg_inputs()))
+def test_numba_backend_matches_torch(name):
+    pytest.importorskip("numba")
+    from torchgesture import reduce as red
+
+    x = _lbg_inputs()[name]
+    reseeds = []
+    original = red._reseed_empty
+
+    def spy(*args):
+        out = original(*args)
+        reseeds.append(out[3])
+        return out
+
+    red._reseed_empty = spy
+    try:
+        ref = lbg_vq(x, 32, backend="torch")
+        got = lbg_vq(x, 32, backend="numba")
+    finally:
+        red._reseed_empty = original
+    assert torch.equal(got[1], ref[1])
+    torch.testing.assert_close(got[0], ref[0], rtol=0, atol=1e-5)
+    if name == "outliers":
+        assert any(reseeds)  # the reseed path ran (in both backends)
+
+
+def test_reseed_keeps_a_frame_in_every_cell():
+    from torchgesture.reduce import _reseed_empty
+
+    # two empty codewords and one cell of two frames: only one frame can move out
+    x = torch.tensor([[0.0], [10.0]], dtype=torch.float64)
+    c = torch.tensor([[5.0], [100.0], [200.0]], dtype=torch.float64)
+    codes = torch.tensor([0, 0])
+    c2, codes2, dist2, changed = _reseed_empty(x, c, codes, (x - c[0]).square().sum(1))
+    assert changed and c2.shape == (2, 1)
+    assert torch.bincount(codes2, minlength=2).tolist() == [1, 1]
+    assert c2[codes2[0], 0] != c2[codes2[1], 0] and float(dist2.min()) == 0.0
+
+
+def test_backend_choice_and_threads():
+    x = smooth(300)
+    with pytest.raises(ValueError, match="backend"):
+        lbg_vq(x, backend="cuda")
+    reducer = TemporalReducer(n_codes=8, backend="torch")
+    assert "backend='torch'" in repr(reducer)
+    assert torch.equal(reducer(x).index, temporal_reduction(x, 8, backend="torch").index)
+    threads = torch.get_num_threads()
+    lbg_vq(x, 8)   # auto: numba where it imports, its torch ops on one thread
+    assert torch.get_num_threads() == threads   # the setting is restored
+
+
 # ---- run collapse ---------------------------------------------------------------------------
 
 def test_collapse_hand_made_runs():

@@ -1,4 +1,5 @@
-"""Compiled CPU kernels behind :mod:`torchgesture.dtak` (``backend="numba"``).
+"""Compiled CPU kernels behind :mod:`torchgesture.dtak` (``backend="numba"``), and the LBG-VQ
+assignment pass behind :func:`torchgesture.reduce.lbg_vq` (:func:`vq_assign`).
 
 The recurrence is serial along a row (``U[i, j]`` needs ``U[i, j-1]``), so the SIMD lanes run
 across *examples*: one query row is swept against every example at once. Examples are sorted
@@ -24,7 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 __all__ = ["GROUP", "Layout", "exp_constants", "cdist_kernel", "frame_kernel_rows",
-           "multiscale_kernel"]
+           "multiscale_kernel", "VQ_BLOCK", "vq_assign"]
 
 #: Lanes per group: one AVX-256 float32 vector.
 GROUP = 8
@@ -214,3 +215,59 @@ def multiscale_kernel(krows, pos, lengths, ly, lyg, koff, soff, ns, ridx, out_la
                 for e in range(ly.size):
                     out_lanes[s, li, e] = prev[ridx[e]] / (i + 1 + ly[e])
                 li += 1
+
+
+#: Frames per block of :func:`vq_assign` (SIMD lanes run across the frames of a block).
+VQ_BLOCK = 64
+
+
+@njit(cache=True, fastmath={"contract"})
+def vq_assign(xt, xn, c, cn, codes, dist, sums, counts):
+    """Nearest codeword of every frame, with the sums and counts of every cell, in one pass.
+
+    xt (D, T) the frames transposed, xn (T,) their squared norms, c (K, D) the codebook and cn (K,)
+    its squared norms; writes codes (T,), dist (T,) the squared distance to the nearest codeword
+    (clamped at 0), sums (K, D) and counts (K,). The same arithmetic as the torch reference
+    (``addmm(cn, x, c.T, alpha=-2).min(1)``: the dot product accumulated in dimension order with
+    fused multiply-adds, the first codeword on ties; the sums accumulated in frame order, as
+    ``index_add_`` does), so the results are the same bit for bit where the BLAS kernel
+    accumulates that way (checked against torch's MKL on AVX-512); elsewhere distances may differ
+    in the last bit. The distance loops run over the frames of a block, which LLVM vectorises
+    (unsigned indices, as in :func:`_sweep`).
+    """
+    d_all, t_all = xt.shape
+    k_all = c.shape[0]
+    w = np.uint64(VQ_BLOCK)
+    best = np.empty(VQ_BLOCK, dtype=xt.dtype)
+    arg = np.empty(VQ_BLOCK, dtype=np.int64)
+    dot = np.empty(VQ_BLOCK, dtype=xt.dtype)
+    sums[:] = 0.0
+    counts[:] = 0
+    for i0 in range(np.uint64(0), np.uint64(t_all), w):
+        n = min(w, np.uint64(t_all) - i0)
+        for j in range(n):
+            best[j] = np.inf
+            arg[j] = 0
+        for k in range(np.uint64(k_all)):
+            for j in range(n):
+                dot[j] = 0.0
+            for d in range(np.uint64(d_all)):
+                ckd = c[k, d]
+                row = xt[d]
+                for j in range(n):
+                    dot[j] += row[i0 + j] * ckd
+            ck, kk = cn[k], np.int64(k)
+            for j in range(n):
+                v = ck + -2.0 * dot[j]
+                closer = v < best[j]
+                best[j] = v if closer else best[j]
+                arg[j] = kk if closer else arg[j]
+        for j in range(n):
+            i = i0 + j
+            code = arg[j]
+            codes[i] = code
+            v = best[j] + xn[i]
+            dist[i] = v if v > 0.0 else 0.0
+            counts[code] += 1
+            for d in range(np.uint64(d_all)):
+                sums[code, d] += xt[d, i]

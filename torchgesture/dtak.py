@@ -21,6 +21,7 @@ gradient, torch otherwise (CUDA, autograd). See docs/dtak.md for the design and 
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Literal
 
@@ -160,6 +161,27 @@ def _gamma(sigma):
 #: DP cells per thread below which the numba backend uses fewer threads: waking a worker costs
 #: microseconds on an idle machine but milliseconds on a busy one, more than a small call's work.
 _CELLS_PER_THREAD = 1 << 20
+
+
+@contextlib.contextmanager
+def _torch_serial():
+    """Run torch ops on one intra-op thread, then restore the user's setting.
+
+    For stretches of small ops (the (T,)-sized steps of the LBG-VQ reduction, the (S, L)-sized
+    ones of the prefilter, the median and the suppression): each would wake torch's other
+    threads for microseconds of work, which costs milliseconds once the machine is busy (the
+    whole search ran 3-9x slower on two threads than on one on the shared 2-core VM). The
+    compiled DTAK kernels run outside it, on :func:`_numba_threads`.
+    """
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _numba_threads(cells: int) -> int:
@@ -459,7 +481,9 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
         gamma = _gamma(sigma)
         per_row = e_all * examples.shape[1]  # elements of one kernel row / one start's DP row
         plan = _plan(ssorted, lmax, max(lmax, _TORCH_BUDGET // per_row), max(1, _TORCH_BUDGET // per_row))
-    chunks = []  # in sorted-start, sorted-length order
+    if use_nb:
+        out = np.empty((s_all, l_all, e_all), dtype=dtype)
+    chunks = []  # torch backend: in sorted-start, sorted-length order
     for k0, k1, frames, pos in plan:
         if use_nb:
             krows = np.empty((frames.size, yflat.shape[1]), dtype=dtype)
@@ -467,14 +491,16 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
             res_l = np.empty((k1 - k0, l_all, e_all), dtype=dtype)
             nb.multiscale_kernel(krows, pos.astype(np.int64), lsorted, lay.ly, lay.lyg, lay.koff,
                                  lay.soff, lay.ns, lay.ridx, res_l)
-            res = np.empty_like(res_l)
-            res[:, :, lay.perm] = res_l
-            chunks.append(torch.from_numpy(res))
+            # back to the caller's order of starts, lengths and examples (numpy: one thread, no
+            # torch ops to wake the pool for)
+            out[np.ix_(sorder[k0:k1], lorder, lay.perm)] = res_l
         else:
             dev = stream.device
             chunks.append(_multiscale_torch(stream, torch.from_numpy(frames).to(dev),
                                             torch.from_numpy(pos).to(dev), torch.from_numpy(lsorted),
                                             ex, el, gamma))
+    if use_nb:
+        return torch.from_numpy(out)
     inv_s = torch.from_numpy(np.argsort(sorder)).to(stream.device)
     inv_l = torch.from_numpy(np.argsort(lorder)).to(stream.device)
     return torch.cat(chunks)[inv_s][:, inv_l]

@@ -10,8 +10,9 @@ time bases. The rules are written out in ``docs/stages.md``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Literal, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -19,6 +20,8 @@ __all__ = [
     "Reduction", "lbg_vq", "collapse_runs", "temporal_reduction", "reduce_span", "original_span",
     "TemporalReducer",
 ]
+
+Backend = Literal["auto", "torch", "numba"]
 
 # Rows per distance block: bounds the (rows, K) float64 score matrix to a few MiB.
 _CHUNK = 1 << 16
@@ -60,9 +63,9 @@ def _cell_stats(x, codes, dist, k):
 def _reseed_empty(x, c, codes, dist):
     """Move every empty codeword onto the farthest frame of the highest-distortion splittable cell.
 
-    This splits that cell deterministically. Empty codewords that cannot be placed (every cell
-    holds identical frames) are dropped, and the codes relabelled. Returns
-    ``(codebook, codes, dist, changed)``.
+    This splits that cell deterministically; a cell never gives away its last frame. Empty
+    codewords that cannot be placed (every cell holds identical frames) are dropped, and the
+    codes relabelled. Returns ``(codebook, codes, dist, changed)``.
     """
     k = c.shape[0]
     counts = torch.bincount(codes, minlength=k)
@@ -82,6 +85,9 @@ def _reseed_empty(x, c, codes, dist):
         distortion[j] -= dist[p]
         dist[p] = 0.0
         counts[e] = 1
+        counts[j] -= 1
+        if counts[j] == 1:  # its last frame stays: an emptied cell would get a NaN mean
+            distortion[j] = 0.0
     keep = counts > 0
     if not keep.all():
         relabel = torch.cumsum(keep, 0) - 1
@@ -106,8 +112,61 @@ def _lloyd(x, c, n_iter: int, tol: float):
     return _reseed_empty(x, c, codes, dist)[:3]
 
 
+def _assign_numba(xt: np.ndarray, xn: np.ndarray, c: torch.Tensor):
+    """:func:`_assign` plus the cells' sums and counts, compiled: ``(codes, dist, sums, counts)``
+    as numpy arrays, the same numbers as the torch ops (see
+    :func:`torchgesture._dtak_numba.vq_assign`)."""
+    from .dtak import _nb
+
+    k, d = c.shape
+    codes, dist = np.empty(xn.size, dtype=np.int64), np.empty(xn.size)
+    sums, counts = np.empty((k, d)), np.empty(k, dtype=np.int64)
+    _nb().vq_assign(xt, xn, c.numpy(), (c * c).sum(1).numpy(), codes, dist, sums, counts)
+    return codes, dist, sums, counts
+
+
+def _lloyd_numba(x, c, n_iter: int, tol: float):
+    """:func:`_lloyd` with the assignment pass compiled (:func:`_assign_numba`: one sweep instead
+    of a (T, K) score matrix and five (T,)-sized ops) and the per-step bookkeeping in numpy. The
+    empty-cell reseed, which is rare, runs the torch code. The mean distortion of the stopping
+    test is summed by numpy, so it may differ from torch's in the last bit: only a decrease lying
+    exactly at ``tol`` could stop differently (no corpus tried showed a difference)."""
+    xt, xn = np.ascontiguousarray(x.numpy().T), x.square().sum(1).numpy()
+    prev, prev_codes = np.inf, None
+    for _ in range(n_iter):
+        codes, dist, sums, counts = _assign_numba(xt, xn, c)
+        reseeded = not counts.all()
+        if reseeded:
+            c, codes, dist, _ = _reseed_empty(x, c, torch.from_numpy(codes), torch.from_numpy(dist))
+            sums = torch.zeros_like(c).index_add_(0, codes, x).numpy()
+            counts = torch.bincount(codes, minlength=c.shape[0]).numpy()
+            codes, dist = codes.numpy(), dist.numpy()
+        d = float(dist.mean())
+        if not reseeded and (prev - d <= tol * d or (prev_codes is not None and np.array_equal(codes, prev_codes))):
+            return c, torch.from_numpy(codes), torch.from_numpy(dist)
+        prev, prev_codes = d, codes
+        c = torch.from_numpy(sums / counts[:, None].astype(np.float64))
+    codes, dist, _, _ = _assign_numba(xt, xn, c)
+    return _reseed_empty(x, c, torch.from_numpy(codes), torch.from_numpy(dist))[:3]
+
+
+def _use_numba(backend: str, x: torch.Tensor) -> bool:
+    """Resolve ``backend`` for ``x``: numba for CPU tensors when it imports (``"auto"``)."""
+    from .dtak import _nb
+
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {backend!r}")
+    if backend == "numba":
+        if _nb() is None:
+            raise ValueError("backend='numba' needs numba (pip install numba)")
+        if x.device.type != "cpu":
+            raise ValueError("backend='numba' runs on CPU tensors only; use backend='torch' on other devices")
+        return True
+    return backend == "auto" and x.device.type == "cpu" and _nb() is not None
+
+
 def lbg_vq(x: torch.Tensor, n_codes: int = 32, n_iter: int = 100, tol: float = 1e-3,
-           eps: float = 1e-2) -> tuple[torch.Tensor, torch.Tensor]:
+           eps: float = 1e-2, backend: Backend = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """Linde-Buzo-Gray vector quantisation of a ``(T, D)`` trajectory.
 
     Starts from the global mean; each round splits the cells with the highest distortion into two
@@ -120,6 +179,12 @@ def lbg_vq(x: torch.Tensor, n_codes: int = 32, n_iter: int = 100, tol: float = 1
     distinct frame. There is no randomness: the result depends only on ``x``.
 
     Distances are computed in float64 on mean-centred data, in blocks of rows.
+    ``backend="torch"`` runs every step in torch (any device; the reference). ``"numba"`` compiles
+    the assignment pass (nearest codeword, cell sums and counts in one sweep, with the same
+    arithmetic, so the same codes and codebook), does the per-iteration bookkeeping in numpy and
+    the few remaining torch ops on one thread: 2-15x less CPU time than torch, the more so the
+    busier the machine (a small op that wakes torch's other threads then costs milliseconds).
+    ``"auto"`` (the default) picks numba for CPU tensors when it imports.
 
     Args:
         x: ``(T, D)`` floating-point frames.
@@ -127,6 +192,7 @@ def lbg_vq(x: torch.Tensor, n_codes: int = 32, n_iter: int = 100, tol: float = 1
         n_iter: the most Lloyd iterations after each split.
         tol: relative distortion decrease that ends the Lloyd iterations.
         eps: split perturbation, in units of the per-dimension standard deviation.
+        backend: ``"auto"``, ``"torch"`` or ``"numba"``.
 
     Returns:
         ``codebook (K', D)`` in ``x``'s dtype, ``K' = min(n_codes, distinct frames)``, and
@@ -139,11 +205,21 @@ def lbg_vq(x: torch.Tensor, n_codes: int = 32, n_iter: int = 100, tol: float = 1
     >>> codes.tolist() == codes[[0, 0, 2, 2, 4]].tolist()
     True
     """
-    _check_frames(x, "lbg_vq")
     if int(n_codes) != n_codes or n_codes < 1:
         raise ValueError(f"n_codes must be a positive integer, got {n_codes}")
     if n_iter < 1 or tol < 0 or not eps > 0:
         raise ValueError(f"need n_iter >= 1, tol >= 0 and eps > 0, got {n_iter}, {tol}, {eps}")
+    _check_frames(x, "lbg_vq")
+    if _use_numba(backend, x):
+        from .dtak import _torch_serial
+
+        with _torch_serial():  # what is left in torch is a series of small ops: one thread is faster
+            return _lbg(x, n_codes, n_iter, tol, eps, _lloyd_numba)
+    return _lbg(x, n_codes, n_iter, tol, eps, _lloyd)
+
+
+def _lbg(x: torch.Tensor, n_codes: int, n_iter: int, tol: float, eps: float, lloyd):
+    """:func:`lbg_vq` on checked input, with the Lloyd refinement ``lloyd``."""
     x64 = x.detach().to(torch.float64)
     mean = x64.mean(0)
     xc = x64 - mean
@@ -161,7 +237,7 @@ def lbg_vq(x: torch.Tensor, n_codes: int = 32, n_iter: int = 100, tol: float = 1
             break  # every cell holds identical frames
         c = torch.cat([c, c[order] + delta])
         c[order] -= delta
-        c, codes, dist = _lloyd(xc, c, n_iter, tol)
+        c, codes, dist = lloyd(xc, c, n_iter, tol)
     return (c + mean).to(x.dtype), codes
 
 
@@ -224,7 +300,7 @@ class Reduction:
 
 
 def temporal_reduction(x: torch.Tensor, n_codes: int = 32, max_gap: int = 5, n_iter: int = 100,
-                       tol: float = 1e-3, eps: float = 1e-2) -> Reduction:
+                       tol: float = 1e-3, eps: float = 1e-2, backend: Backend = "auto") -> Reduction:
     """LBG-VQ + run collapse of one ``(T, D)`` trajectory (see :func:`lbg_vq`, :func:`collapse_runs`).
 
     >>> t = torch.linspace(0, 6.28, 600)
@@ -232,7 +308,7 @@ def temporal_reduction(x: torch.Tensor, n_codes: int = 32, max_gap: int = 5, n_i
     >>> r.frames.shape[1], r.index[0].item(), r.index[-1].item(), r.kept_fraction < 0.25
     (2, 0, 599, True)
     """
-    codebook, codes = lbg_vq(x, n_codes, n_iter=n_iter, tol=tol, eps=eps)
+    codebook, codes = lbg_vq(x, n_codes, n_iter=n_iter, tol=tol, eps=eps, backend=backend)
     index = collapse_runs(codes, max_gap)
     return Reduction(x.index_select(0, index), index, codes, codebook, x.shape[0])
 
@@ -300,15 +376,17 @@ class TemporalReducer(nn.Module):
     """
 
     def __init__(self, n_codes: int = 32, max_gap: int = 5, n_iter: int = 100, tol: float = 1e-3,
-                 eps: float = 1e-2):
+                 eps: float = 1e-2, backend: Backend = "auto"):
         super().__init__()
         self.n_codes, self.max_gap, self.n_iter, self.tol, self.eps = n_codes, max_gap, n_iter, tol, eps
+        self.backend = backend
 
     def forward(self, x: torch.Tensor | Sequence[torch.Tensor]) -> Reduction | list[Reduction]:
-        kw = dict(n_codes=self.n_codes, max_gap=self.max_gap, n_iter=self.n_iter, tol=self.tol, eps=self.eps)
+        kw = dict(n_codes=self.n_codes, max_gap=self.max_gap, n_iter=self.n_iter, tol=self.tol, eps=self.eps,
+                  backend=self.backend)
         if isinstance(x, torch.Tensor):
             return temporal_reduction(x, **kw)
         return [temporal_reduction(xi, **kw) for xi in x]
 
     def extra_repr(self) -> str:
-        return f"n_codes={self.n_codes}, max_gap={self.max_gap}"
+        return f"n_codes={self.n_codes}, max_gap={self.max_gap}, backend={self.backend!r}"
