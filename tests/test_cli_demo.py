@@ -15,6 +15,8 @@ def test_demo_leaves_results_a_person_can_open(tmp_path):
     with open(out / "table2.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert {r[1] for r in rows[1:]} >= {"nod", "shake"}
+    column = rows[0].index("threshold")
+    assert all(float(r[column]) > 0 for r in rows[1:])  # each gesture's decision threshold is on record
     for gesture in ("shake", "nod", "so_what", "to_fro", "regress"):
         assert (out / "detections" / f"{gesture}.csv").exists()
     assert any((out / "detections" / "elan").glob("*.eaf"))

@@ -1,6 +1,7 @@
 """``torchgesture retrieve`` end to end on a small synthetic corpus."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -32,7 +33,7 @@ def retrieve(corpus, out, *extra):
 def test_end_to_end_with_tuning_and_exports(corpus, tmp_path, capsys):
     out = tmp_path / "shake.csv"
     assert retrieve(corpus, out, "--tune", str(corpus / "truth.csv"), "--elan", str(tmp_path / "elan"),
-                    "--anvil", str(tmp_path / "anvil")) == 0
+                    "--anvil", str(tmp_path / "anvil"), "--summary", str(tmp_path / "shake.json")) == 0
     summary = capsys.readouterr().out.strip().splitlines()[-1]
     assert summary.startswith("shake: ") and "detections in 3 sessions" in summary and "min searched" in summary
     assert "3-fold CV by sessions" in summary and "% of frames kept" in summary
@@ -43,6 +44,9 @@ def test_end_to_end_with_tuning_and_exports(corpus, tmp_path, capsys):
     assert precision_recall_f(det, truth, "shake").f >= 0.5
     threshold = float(summary.split("threshold ")[1].split()[0])
     assert min(d.score for d in det) >= threshold * (1 - 1e-3)
+    record = json.loads((tmp_path / "shake.json").read_text())
+    assert record["threshold"] == pytest.approx(threshold, rel=1e-3) and record["detections"] == len(det)
+    assert record["threshold_source"].startswith("3-fold CV") and record["region"] == "head"
     eafs = sorted((tmp_path / "elan").glob("*.eaf"))
     assert [p.stem for p in eafs] == sorted({d.session for d in det})
     back = [s for p in eafs for s in read_annotations(p)["shake"]]

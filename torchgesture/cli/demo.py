@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import html
+import json
 import time
 from pathlib import Path
 
@@ -42,6 +43,7 @@ def _sessions_by_split(corpus_dir: Path) -> dict[str, list[str]]:
 
 def run(args) -> int:
     from ..evaluate import gesture_report
+    from ..io._atomic import atomic_path
     from ..io.annotations import read_csv, write_csv
     from .__main__ import main as cli
 
@@ -71,17 +73,20 @@ def run(args) -> int:
             det.parent.mkdir(exist_ok=True)
             call("retrieve", corpus, "--examples", corpus / "examples.csv", "--gesture", gesture,
                  "--region", region, "--tune", tune_csv, "--sessions", ",".join(searched), "--out", det,
-                 "--elan", det.parent / "elan", "--anvil", det.parent / "anvil", "--quiet")
+                 "--elan", det.parent / "elan", "--anvil", det.parent / "anvil",
+                 "--summary", det.with_suffix(".json"), "--quiet")
             detections[gesture] = det
 
     _step("3/6 evaluation against the planted ground truth")
     found = [s for det in detections.values() for s in read_csv(det)]
     regions = {g: region for region, gestures in GESTURES.items() for g in gestures}
+    thresholds = {g: json.loads(det.with_suffix(".json").read_text())["threshold"] for g, det in detections.items()}
     report = gesture_report(found, [s for s in truth if s.session in set(searched)],
-                            tune_sessions=splits.get("tune", []), regions=regions)
+                            tune_sessions=splits.get("tune", []), regions=regions, thresholds=thresholds)
     report.to_csv(out / "table2.csv")
     table = report.to_markdown()
-    (out / "table2.md").write_text(table + "\n")
+    with atomic_path(out / "table2.md") as tmp:
+        tmp.write_text(table + "\n")
     print(table)
 
     _step("4/6 gesture-constrained DBNs trained on the retrieved gestures")
@@ -130,6 +135,8 @@ def run(args) -> int:
 
 
 def _write_index(path: Path, out: Path, table: str, video, sheet, report: Path, detections) -> None:
+    from ..io._atomic import atomic_path
+
     def rel(p: Path) -> str:
         return html.escape(str(Path(p).resolve().relative_to(out.resolve())))
 
@@ -145,4 +152,5 @@ def _write_index(path: Path, out: Path, table: str, video, sheet, report: Path, 
                   f"<video controls width='100%' src='{rel(video)}'></video>"]
     if sheet is not None:
         parts += ["<h2>A recorded session</h2>", f"<img width='100%' src='{rel(sheet)}'>"]
-    path.write_text("\n".join(parts) + "\n")
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(parts) + "\n")

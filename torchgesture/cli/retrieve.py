@@ -47,6 +47,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
                         help="reject segments closer to another gesture's examples (default: off)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
+    parser.add_argument("--summary", metavar="JSON",
+                        help="also write the run's figures as JSON: threshold and how it was chosen, sigma, "
+                             "contrast, sessions, minutes searched, frames kept, detections")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     shard = parser.add_argument_group("sharded retrieval (Lightning; see docs/models.md)")
     shard.add_argument("--devices", type=int, default=1, metavar="N",
@@ -80,6 +83,7 @@ def _sigma(text: str | None):
 
 
 def run(args) -> int:
+    import json
     import time
 
     from tqdm import tqdm
@@ -87,6 +91,7 @@ def run(args) -> int:
     from ..errors import FormatError
     from ..evaluate import write_detections
     from ..io import Corpus
+    from ..io._atomic import atomic_path
     from ..io.annotations import read_csv
     from ..retrieval import GestureRetriever, apply_threshold
 
@@ -152,8 +157,16 @@ def run(args) -> int:
     for directory, fmt in ((args.elan, "eaf"), (args.anvil, "anvil")):
         if directory:
             write_detections(directory, detections, format=fmt)
+    contrast = bool(retriever.contrast and retriever.contrast_labels_)
+    if args.summary:
+        summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
+                   "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
+                   "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
+                   "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
+        with atomic_path(args.summary) as tmp:
+            tmp.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
-          f"contrast {'on' if retriever.contrast and retriever.contrast_labels_ else 'off'}; "
+          f"contrast {'on' if contrast else 'off'}; "
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0
