@@ -113,7 +113,7 @@ def test_linear_export_matches_estimators():
 
 
 @pytest.mark.parametrize("X, kw, match", [
-    (np.ones((1, 3)), {}, "1 sample"),
+    (np.ones((0, 3)), {}, "0 sample"),
     (np.array([[1.0, np.nan], [2.0, 1.0]]), {}, "NaN"),
     (np.array([[1.0, -2.0], [2.0, 1.0]]), {}, "Negative"),
     (np.ones((5, 2)), dict(nu=0.0), "nu"),

@@ -290,8 +290,10 @@ def test_errors(tiny):
     with pytest.raises(FormatError, match="session 's1' has no 'hands' region"):
         r.fit(tiny, tiny / "ex.csv", "nod", "hands")
     (tiny / "s2.npz").unlink()
-    with pytest.raises(FormatError, match="only one example"):
-        r.fit(tiny, tiny / "ex.csv", "shake", "head")
+    one = GestureRetriever.default().fit(tiny, tiny / "ex.csv", "shake", "head")
+    assert one.loo_scores_.numel() == 0 and math.isnan(one.default_threshold_)
+    with pytest.raises(FormatError, match="no examples-only threshold"):
+        one.retrieve()
     with pytest.raises(FormatError, match=r"session\(s\) s9 not in corpus"):
         r.fit(tiny, [Span(0, 1, "nod", "s1"), Span(0, 1, "nod", "s9")], "nod", "head")
     with pytest.raises(FormatError, match="ends after the session"):

@@ -179,10 +179,14 @@ class OneClassPrefilter(OutlierMixin, BaseEstimator):
     def fit(self, X, y=None) -> "OneClassPrefilter":
         """Fit on ``X (n_examples, D)``, the per-dimension stds of the examples (``y`` is ignored).
 
+        With a single example there is no leave-one-out: every dimension's classifier is kept
+        (``selected_`` all True), ``loo_accuracy_`` is NaN, ``fused_accuracy_`` NaN and
+        ``target_met_`` False; each classifier then accepts a std at least the example's.
+
         Raises:
-            ValueError: fewer than 2 examples, NaN/inf or negative values, bad parameters.
+            ValueError: no example, NaN/inf or negative values, bad parameters.
         """
-        X = validate_data(self, X, dtype=np.float64, ensure_min_samples=2)
+        X = validate_data(self, X, dtype=np.float64, ensure_min_samples=1)
         check_non_negative(X, "OneClassPrefilter.fit (X holds standard deviations)")
         if not 0.0 < self.nu <= 1.0:
             raise ValueError(f"nu must be in (0, 1], got {self.nu}")
@@ -191,17 +195,23 @@ class OneClassPrefilter(OutlierMixin, BaseEstimator):
         if self.kernel not in _KERNELS:
             raise ValueError(f"kernel must be one of {_KERNELS}, got {self.kernel!r}")
         n, D = X.shape
-        accepted = np.zeros((n, D), dtype=bool)
-        rest = ~np.eye(n, dtype=bool)
-        for d in range(D):
-            col = X[:, d]
-            for i in range(n):
-                est = self._svm().fit(col[rest[i]].reshape(-1, 1))
-                accepted[i, d] = self._dim_decision(est, col[i:i + 1])[0] >= 0
-        self.loo_accuracy_ = accepted.mean(0)
-        self.selected_ = self._select(accepted, self.loo_accuracy_)
-        self.fused_accuracy_ = float(accepted[:, self.selected_].all(1).mean())
-        self.target_met_ = self.fused_accuracy_ >= self.target_accuracy
+        if n == 1:  # nothing to leave out: no selection possible, keep every dimension
+            self.loo_accuracy_ = np.full(D, np.nan)
+            self.selected_ = np.ones(D, dtype=bool)
+            self.fused_accuracy_ = float("nan")
+            self.target_met_ = False
+        else:
+            accepted = np.zeros((n, D), dtype=bool)
+            rest = ~np.eye(n, dtype=bool)
+            for d in range(D):
+                col = X[:, d]
+                for i in range(n):
+                    est = self._svm().fit(col[rest[i]].reshape(-1, 1))
+                    accepted[i, d] = self._dim_decision(est, col[i:i + 1])[0] >= 0
+            self.loo_accuracy_ = accepted.mean(0)
+            self.selected_ = self._select(accepted, self.loo_accuracy_)
+            self.fused_accuracy_ = float(accepted[:, self.selected_].all(1).mean())
+            self.target_met_ = self.fused_accuracy_ >= self.target_accuracy
         self.estimators_ = [self._svm().fit(X[:, [d]]) for d in range(D)]
         if self.kernel == "linear":
             self.weights_ = np.array([e.coef_[0, 0] for e in self.estimators_], dtype=np.float64)

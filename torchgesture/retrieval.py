@@ -158,19 +158,19 @@ def greedy_nms(starts: np.ndarray, ends: np.ndarray, scores: np.ndarray,
     groups = np.zeros(len(starts), dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
     order = np.lexsort((ends, starts, -scores, groups))
     keep = np.zeros(len(starts), dtype=bool)
-    occupied = np.zeros(int(ends.max()), dtype=bool)
+    # plain Python ints and a bytearray: its find() tests a range in C, without the per-call
+    # overhead of a numpy slice (this loop runs once per segment and window)
+    occupied = bytearray(int(ends.max()))
     current = None
     touched: list[tuple[int, int]] = []
-    for i in order.tolist():
-        g = groups[i]
+    for i, a, b, g in zip(order.tolist(), starts[order].tolist(), ends[order].tolist(), groups[order].tolist()):
         if g != current:  # a new group: free the frames the previous one occupied
-            for a, b in touched:
-                occupied[a:b] = False
+            for lo, hi in touched:
+                occupied[lo:hi] = bytes(hi - lo)
             touched, current = [], g
-        a, b = starts[i], ends[i]
-        if not occupied[a:b].any():
+        if occupied.find(1, a, b) < 0:
             keep[i] = True
-            occupied[a:b] = True
+            occupied[a:b] = b"\x01" * (b - a)
             touched.append((a, b))
     return np.flatnonzero(keep)
 
@@ -199,28 +199,31 @@ def candidate_spans(scores: SessionScores, contrast: bool = True, score: torch.T
         if score.shape != scores.score.shape:
             raise ValueError(f"score must be {tuple(scores.score.shape)}, got {tuple(score.shape)}")
         scores = dataclasses.replace(scores, score=score.to(torch.float64))
-    ok = scores.eligible(contrast)
-    seg = scores.segmentation
-    value = scores.score
-    lengths = seg.lengths
-    if per_window:
-        member_ok = seg.window_mask() & ok[seg.members[:, 0]]
-        m, li = member_ok.nonzero(as_tuple=True)
-        si = seg.members[m, 0]
+    from .dtak import _torch_serial
+
+    with _torch_serial():  # small tensor ops and a Python loop: one thread is faster
+        ok = scores.eligible(contrast)
+        seg = scores.segmentation
+        value = scores.score
+        lengths = seg.lengths
+        if per_window:
+            member_ok = seg.window_mask() & ok[seg.members[:, 0]]
+            m, li = member_ok.nonzero(as_tuple=True)
+            si = seg.members[m, 0]
+            lo = seg.starts[si]
+            kept = greedy_nms(lo.numpy(), (lo + lengths[li]).numpy(), value[si, li].numpy(), seg.members[m, 1].numpy())
+            # a segment kept in several windows enters the union once
+            pairs = torch.unique(torch.stack([si[kept], li[kept]], 1), dim=0).reshape(-1, 2)
+            si, li = pairs[:, 0], pairs[:, 1]
+        else:
+            si, li = ok.nonzero(as_tuple=True)
         lo = seg.starts[si]
-        kept = greedy_nms(lo.numpy(), (lo + lengths[li]).numpy(), value[si, li].numpy(), seg.members[m, 1].numpy())
-        # a segment kept in several windows enters the union once
-        pairs = torch.unique(torch.stack([si[kept], li[kept]], 1), dim=0).reshape(-1, 2)
-        si, li = pairs[:, 0], pairs[:, 1]
-    else:
-        si, li = ok.nonzero(as_tuple=True)
-    lo = seg.starts[si]
-    kept = greedy_nms(lo.numpy(), (lo + lengths[li]).numpy(), value[si, li].numpy())
-    si, li = si[kept], li[kept]
-    t0, t1 = scores.seconds(si, li)
-    vals = value[si, li].tolist()
-    spans = [Span(float(a), float(b), scores.label, scores.session, float(v)) for a, b, v in zip(t0, t1, vals)]
-    return sorted(spans, key=lambda x: (x.start, x.end))
+        kept = greedy_nms(lo.numpy(), (lo + lengths[li]).numpy(), value[si, li].numpy())
+        si, li = si[kept], li[kept]
+        t0, t1 = scores.seconds(si, li)
+        vals = value[si, li].tolist()
+        spans = [Span(float(a), float(b), scores.label, scores.session, float(v)) for a, b, v in zip(t0, t1, vals)]
+        return sorted(spans, key=lambda x: (x.start, x.end))
 
 
 def apply_threshold(candidates: Iterable[Span], threshold: float) -> list[Span]:
@@ -574,8 +577,7 @@ class GestureRetriever(nn.Module):
             progress: show a progress bar while normalising.
 
         Raises:
-            ValueError / FormatError: an unknown region, no (or fewer than two) examples of the
-                label, an example session missing from the corpus or lacking the region, an
+            ValueError / FormatError: an unknown region, no example of the label, an example session missing from the corpus or lacking the region, an
                 example outside its session or too short to keep a reduced frame.
         """
         from tqdm import tqdm
@@ -593,9 +595,6 @@ class GestureRetriever(nn.Module):
         if not target:
             present = sorted({s.label for s in spans})
             raise FormatError(where, f"no examples labelled {label!r} (labels present: {', '.join(present) or 'none'})")
-        if len(target) < 2:
-            raise FormatError(where, f"only one example labelled {label!r}; the prefilter and the threshold "
-                              "need at least two")
         if self.contrast_labels is None:
             others = sorted({s.label for s in spans} - {label})
             self.contrast_labels_ = tuple(o for o in others if GESTURE_REGION.get(o, region) == region)
@@ -665,9 +664,12 @@ class GestureRetriever(nn.Module):
             except ValueError as err:
                 raise FormatError(where, f"cannot derive sigma from the {label!r} examples ({region}): {err}") from None
         self.sigma_ = float(self.aligner_.sigma)
-        self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
-
-        self.default_threshold_ = examples_threshold(self.loo_scores_, self.default_quantile, self.default_factor)
+        if len(ex) > 1:
+            self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
+            self.default_threshold_ = examples_threshold(self.loo_scores_, self.default_quantile, self.default_factor)
+        else:  # one example has no leave-one-out score, so no examples-only threshold: tune or give one
+            self.loo_scores_ = torch.zeros(0, dtype=torch.float64)
+            self.default_threshold_ = math.nan
         return self
 
     def _check_fitted(self) -> None:
@@ -677,22 +679,28 @@ class GestureRetriever(nn.Module):
     # ------------------------------------------------------------------ scoring
 
     def _passed(self, stream: torch.Tensor, seg: Segmentation) -> torch.Tensor:
+        from .dtak import _torch_serial
         from .prefilter import segment_std
 
-        if self._prefilter_module is not None:
-            ok = self._prefilter_module(stream, seg.starts, seg.lengths)
-        else:
-            stds = segment_std(stream, seg.starts, seg.lengths)
-            flat = stds.reshape(-1, stds.shape[-1])
-            finite = torch.isfinite(flat).all(1)
-            ok = torch.zeros(flat.shape[0], dtype=torch.bool)
-            if finite.any():
-                ok[finite] = torch.from_numpy(self.prefilter_.predict(flat[finite].double().numpy()) == 1)
-            ok = ok.reshape(stds.shape[:2])
-        return ok & seg.mask
+        with _torch_serial():  # (S, L)-sized ops: one thread is faster
+            if self._prefilter_module is not None:
+                ok = self._prefilter_module(stream, seg.starts, seg.lengths)
+            else:
+                stds = segment_std(stream, seg.starts, seg.lengths)
+                flat = stds.reshape(-1, stds.shape[-1])
+                finite = torch.isfinite(flat).all(1)
+                ok = torch.zeros(flat.shape[0], dtype=torch.bool)
+                if finite.any():
+                    ok[finite] = torch.from_numpy(self.prefilter_.predict(flat[finite].double().numpy()) == 1)
+                ok = ok.reshape(stds.shape[:2])
+            return ok & seg.mask
 
     def _median_dtak(self, stream, starts, lengths, frames, frame_lengths) -> torch.Tensor:
-        return _median(self.aligner_(stream, starts, lengths, frames, frame_lengths).double(), -1)
+        from .dtak import _torch_serial
+
+        tau = self.aligner_(stream, starts, lengths, frames, frame_lengths)  # on the user's threads
+        with _torch_serial():
+            return _median(tau.double(), -1)
 
     def score_session(self, name: str, contrast: bool | None = None) -> SessionScores:
         """Reduce, segment, prefilter and score one session (cached per session).
@@ -702,12 +710,15 @@ class GestureRetriever(nn.Module):
         The contrast gestures are scored too when ``contrast`` (default: the ``contrast``
         setting) is on, and added to the cached scores when a later call asks for them.
         """
+        from .dtak import _torch_serial
+
         self._check_fitted()
         contrast = self.contrast if contrast is None else contrast
         result = self._scores.get(name)
         if result is None:
             red = self.reduction(name)
-            seg = self.segmenter(len(red), self.example_lengths_)
+            with _torch_serial():
+                seg = self.segmenter(len(red), self.example_lengths_)
             passed = self._passed(red.frames.double(), seg)
             score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
             result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score)
@@ -721,14 +732,19 @@ class GestureRetriever(nn.Module):
     def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor, frames: torch.Tensor,
                     lengths: torch.Tensor) -> torch.Tensor:
         """``(S, L)`` median DTAK against ``frames`` where ``passed``, NaN elsewhere."""
-        score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
-        rows = passed.any(1).nonzero().flatten()
-        if len(rows):
+        from .dtak import _torch_serial
+
+        with _torch_serial():  # small ops here; the DTAK kernels in _median_dtak use the user's threads
+            score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
+            rows = passed.any(1).nonzero().flatten()
+            if not len(rows):
+                return score
             stream = red.frames.double()
             # every start is scored for every length; a DTAK row depends only on the rows before
             # it, so padding the end changes nothing for the segments that fit (the rest is masked)
             stream = torch.cat([stream, stream[-1:].expand(int(seg.lengths[-1]), -1)])
-            med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths)
+        med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths)
+        with _torch_serial():
             score[rows] = torch.where(passed[rows], med, torch.nan)
         return score
 
@@ -748,6 +764,9 @@ class GestureRetriever(nn.Module):
             return float(self.threshold)
         if self.threshold_fit_ is not None:
             return self.threshold_fit_.threshold
+        if math.isnan(self.default_threshold_):
+            raise FormatError("examples", f"one example of {self.label_!r} has no leave-one-out score, so no "
+                              "examples-only threshold; call fit_threshold (--tune) or pass threshold=")
         return self.default_threshold_
 
     @property

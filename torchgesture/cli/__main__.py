@@ -12,7 +12,7 @@ import sys
 from ..errors import TorchGestureError
 
 #: Subcommand modules, in the order ``--help`` lists them.
-SUBCOMMANDS = ["info", "make_corpus", "retrieve", "render", "train_dbn", "train_generator", "synthesize", "analyze", "demo"]
+SUBCOMMANDS = ["info", "make_corpus", "retrieve", "render", "train_dbn", "train_generator", "synthesize", "analyze", "few_examples", "demo"]
 
 
 def build_parser() -> argparse.ArgumentParser:
