@@ -2,6 +2,8 @@ site_name: torchgesture
 site_description: Retrieve prototypical gestures from motion capture with a few examples, relate them to discourse functions, synthesize them from speech.
 repo_name: torchgesture
 docs_dir: docs
+exclude_docs: |
+  hooks/
 strict: true
 theme:
   name: material
@@ -23,6 +25,11 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/hooks/doctest_fences.py:DoctestFences
+            docstring_options:
+              # shapes and meaning go in the text; types where the signature has them
+              warn_missing_types: false
             docstring_style: google
             show_source: false
             show_root_heading: true
