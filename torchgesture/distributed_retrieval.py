@@ -599,8 +599,8 @@ def retrieve_sharded(retriever: GestureRetriever, sessions: Iterable[str] | None
         threshold: a fixed threshold (else the cross-validated one, else
             :attr:`GestureRetriever.decision_threshold`).
         tune_sessions, n_folds, rule: as :meth:`GestureRetriever.fit_threshold`.
-        contrast, accelerator, devices, num_nodes, strategy, progress, timeout,
-        process_group_backend: as :func:`gather_candidates`.
+        contrast, accelerator, devices, num_nodes, strategy, progress, timeout, process_group_backend: as
+            :func:`gather_candidates`.
 
     Returns:
         spans (seconds, original stream) in session order, then by start; ``score`` = median
