@@ -24,7 +24,7 @@ demo: $(STAMP)
 # pytest's exit code 5 ("no tests collected") is a failure here: a suite that runs nothing is broken.
 test: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) -q
-	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir build/site
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir build/site
 
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir build/site

@@ -1,35 +1,56 @@
-"""Retrieval F of torchgesture's detector against two query-by-example peers, under one protocol.
+"""Retrieval F of torchgesture's detector against two query-by-example peers (issue #3a).
 
-Every method scores the *same* candidate segments: the retriever's own reduced, z-normalised
-streams (``Reduction.frames``), its multi-scale segments and the segments its one-class prefilter
-passes (``SessionScores.passed``); only the ``(S, L)`` score matrix differs (higher = more similar,
-NaN = not a candidate). The matrix then goes through the same suppression
-(:func:`~torchgesture.retrieval.candidate_spans`, per window then over the union, contrast off),
-the same 3-fold threshold CV on the tune sessions (:func:`~torchgesture.retrieval.fit_threshold`)
-and the same F (paper's overlap rule) on the held-out search sessions.
+Two comparisons, one threshold protocol. Every method turns a session into scored, non-overlapping
+candidate spans; the threshold is fitted by the same 3-fold CV on the tune sessions
+(:func:`~torchgesture.retrieval.fit_threshold`) and F is measured on the held-out search sessions
+with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`).
 
-Methods:
+**End to end** (the headline: each method as a user would run it):
 
-- ``tg``: ``GestureRetriever.default()`` — median DTAK, σ = the median rule (the default);
-- ``tg σ=0.1``: ``GestureRetriever.default(sigma=0.1)`` — the paper's kernel width;
-- ``MASS`` (STUMPY): each reduced example ``(n_e, D)`` is linearly resampled to every segment
-  length ``l``; ``stumpy.mass`` gives its z-normalised Euclidean distance profile per dimension,
-  the profiles are summed over dimensions and divided by ``sqrt(l)`` (the distance of a length-l
-  window grows as ``sqrt(l)``); segment ``(s, l)`` scores ``-median_e profile_e,l[starts[s]]``.
-  Resampling makes the distance exact for every (start, length), so no neighbourhood search is
-  needed;
-- ``DTW`` (dtaidistance, C): ``d = dtw_ndim.distance(stream[s:s+l], example_e, use_c=True)``
-  (Euclidean frame cost, sqrt of the summed squared costs along the path) for every passed
-  segment; segment score ``-median_e d² / (l + n_e)`` (the squared cost per step of the longest
-  possible path, so lengths compare).
+- ``tg``: ``GestureRetriever.default()`` (LBG-VQ reduction, multi-scale segments, one-class
+  prefilter, median DTAK, σ = median rule, suppression), contrast off (the default);
+  ``tg+contrast``: the same with ``contrast=True`` (a segment closer to another gesture's examples
+  is dropped);
+- ``MASS`` (STUMPY): on the corpus-z-normalised, unreduced stream at its own frame rate, each
+  example ``(m_e, D)`` at its own length; ``stumpy.mass`` gives the z-normalised Euclidean distance
+  profile of each dimension, combined as ``sqrt(mean_d d_d² / m_e)`` (the all-dimensions profile,
+  = ``sqrt(2 (1 − mean_d ρ_d))`` with ρ the Pearson correlation, so lengths compare); the median
+  over examples at each start (profiles aligned by start; an example that does not fit before the
+  end is left out); a match spans ``[start, start + median m_e)``; greedy non-maximum suppression
+  with an exclusion zone of half the median example length (starts closer than that compete);
+  score = −distance;
+- ``sDTW`` (dtaidistance): ``subsequence.dtw.subsequence_alignment(example, stream, use_c=True)``
+  (n-dim: squared Euclidean frame cost, default penalty 0.1) gives the matching function — the
+  DTW distance of the best match *ending* at each frame divided by the example length
+  (``sqrt(cost) / m_e``); the median over examples at each end; exclusion-zone suppression over
+  the ends as for MASS; a kept end's start is the median over examples of the start of its best
+  warping path (``matching_function_startpoint``); score = −distance.
 
-    python benchmarks/retrieval_peers.py --quick     # 1 Bandai target + 1 synthetic gesture
-    python benchmarks/retrieval_peers.py             # 6 Bandai targets + 5 synthetic gestures
+**Ablation** (kernel only, "given torchgesture's segments and prefilter"): MASS and DTW score
+torchgesture's own reduced streams, multi-scale segments and prefilter survivors
+(``SessionScores.passed``), and their ``(S, L)`` matrix goes through torchgesture's suppression
+(:func:`~torchgesture.retrieval.candidate_spans`); only the kernel differs:
+
+- ``MASS-seg``: each reduced example is linearly resampled to every segment length ``l``; the
+  per-dimension ``stumpy.mass`` profiles are combined as above; segment score = −median over examples;
+- ``DTW-seg``: ``dtw_ndim.distance(segment, example, use_c=True)``; score = −median_e d² / (l + n_e).
+
+    python benchmarks/retrieval_peers.py --quick     # 1 Bandai target + 1 synthetic gesture, no files written
+    python benchmarks/retrieval_peers.py             # 6 Bandai targets + 5 synthetic gestures → docs/results-peers.md
+
+Also measured: retriever variants (:data:`TG_VARIANTS`: wider kernels, frame velocities appended)
+and the peers at other exclusion zones (:func:`exclusion_sweep`). The full run writes
+``docs/results-peers.md`` and the ``peers`` section of ``docs/results.md`` and keeps its rows in
+``--work``; ``--from-cache`` rewrites both from them without scoring.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import datetime
+import json
 import os
+import pickle
 import platform
 import sys
 import time
@@ -41,18 +62,140 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchgesture.evaluate import PRF, precision_recall_f  # noqa: E402
-from torchgesture.io.annotations import read_csv  # noqa: E402
-from torchgesture.retrieval import (GestureRetriever, SessionScores, apply_threshold,  # noqa: E402
-                                    candidate_spans, fit_threshold)
+from torchgesture.evaluate import PRF, precision_recall_f
+from torchgesture.io.annotations import read_csv
+from torchgesture.io.spans import Span
+from torchgesture.retrieval import (
+    GestureRetriever,
+    SessionScores,
+    apply_threshold,
+    candidate_spans,
+    fit_threshold,
+    greedy_nms,
+)
 
 BANDAI_TARGETS = ["wave_both", "wave_left", "wave_right", "bye", "byebye", "guide"]
 SYNTH_TARGETS = [("nod", "head"), ("shake", "head"), ("so_what", "hands"), ("to_fro", "hands"), ("regress", "hands")]
-METHODS = ("tg", "tg σ=0.1", "MASS", "DTW")
+#: the end-to-end methods and the kernel-only ablation (``tg`` is shared)
+E2E = ("tg", "tg+contrast", "MASS", "sDTW")
+ABLATION = ("tg", "MASS-seg", "DTW-seg")
+#: exclusion zone of the peers' suppression, as a fraction of the median example length
+EXCLUSION = 0.5
+#: retriever variants tried to widen the margin (issue step 3), tg's other options at their defaults
+TG_VARIANTS = {"σ×2": {"sigma_factor": 2.0}, "σ×4": {"sigma_factor": 4.0}, "σ×8": {"sigma_factor": 8.0},
+               "+velocity": {"velocity": True}}
 
 
-def _examples(r: GestureRetriever) -> list[np.ndarray]:
-    return [r.example_frames_[i, :n].double().numpy() for i, n in enumerate(r.example_lengths_.tolist())]
+def _velocity(x: torch.Tensor, fps: float) -> torch.Tensor:
+    """``(T, D)`` degrees → ``(T, D)`` degrees/s: central differences of the unwrapped angles."""
+    d = torch.remainder(torch.diff(x.double(), dim=0) + 180.0, 360.0) - 180.0
+    return (torch.cat([d[:1], (d[1:] + d[:-1]) / 2, d[-1:]]) * fps).to(x.dtype)
+
+
+class _VelocityRetriever(GestureRetriever):
+    """The default retriever on the angles with their frame velocities appended (``(T, 2D)``,
+    z-normalised together), a variant tried here, not an option of the toolkit."""
+
+    def _features(self, session):
+        x = super()._features(session)
+        return torch.cat([x, _velocity(x, session.fps)], 1)
+
+
+def _retriever(options: dict | None) -> GestureRetriever:
+    options = dict(options or {})
+    cls = _VelocityRetriever if options.pop("velocity", False) else GestureRetriever
+    return cls.default(**options)
+
+
+@contextlib.contextmanager
+def _one_numba_thread():
+    """stumpy's numba kernels spin threads that fight for the 2 shared cores: one call cost ~110 ms
+    with the default thread pool and ~8 ms with one thread (12-D, 9000 frames)."""
+    import numba
+
+    n = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(n)
+
+
+def _mass_profile(query: np.ndarray, stream: np.ndarray) -> np.ndarray:
+    """``(N − m + 1,)``: ``sqrt(mean_d d_d² / m)`` of the per-dimension ``stumpy.mass`` profiles of
+    ``query (m, D)`` in ``stream (N, D)``. A constant window has no z-normalised shape; stumpy
+    gives it the distance ``sqrt(m)`` (or 0 against a constant query), any NaN/inf left gets the
+    largest distance ``2 sqrt(m)``."""
+    import stumpy
+
+    m = len(query)
+    sq = np.zeros(len(stream) - m + 1)
+    for d in range(stream.shape[1]):
+        p = np.nan_to_num(stumpy.mass(query[:, d], stream[:, d]), nan=2 * np.sqrt(m), posinf=2 * np.sqrt(m))
+        sq += p * p
+    return np.sqrt(sq / (stream.shape[1] * m))
+
+
+def _spans(session: str, label: str, fps: float, lo: np.ndarray, hi: np.ndarray, dist: np.ndarray) -> list[Span]:
+    return [Span(a / fps, b / fps, label, session, -float(v)) for a, b, v in zip(lo.tolist(), hi.tolist(), dist)]
+
+
+def _suppress(pos: np.ndarray, dist: np.ndarray, zone: int) -> np.ndarray:
+    """Exclusion-zone suppression: in ascending distance, a position is kept unless it lies within
+    ``zone`` frames of one already kept (``|i − j| < zone``, via intervals ``[i, i + zone)``)."""
+    ok = np.isfinite(dist)
+    keep = greedy_nms(pos[ok], pos[ok] + max(1, zone), -dist[ok])
+    return np.flatnonzero(ok)[keep]
+
+
+def mass_candidates(session: str, label: str, stream: np.ndarray, fps: float,
+                    examples: list[np.ndarray]) -> list[Span]:
+    """End-to-end MASS: median over examples of the start-aligned distance profiles, suppressed."""
+    n = len(stream)
+    width = round(float(np.median([len(e) for e in examples])))
+    if n < width:
+        return []
+    prof = np.full((len(examples), n - width + 1), np.nan)
+    with _one_numba_thread():
+        for k, ex in enumerate(examples):
+            if len(ex) <= n:
+                p = _mass_profile(ex, stream)
+                prof[k, :min(len(p), prof.shape[1])] = p[:prof.shape[1]]
+    with np.errstate(all="ignore"), _warnings_off():
+        med = np.nanmedian(prof, 0)
+    starts = np.arange(len(med))
+    keep = _suppress(starts, med, int(EXCLUSION * width))
+    return _spans(session, label, fps, starts[keep], starts[keep] + width, med[keep])
+
+
+@contextlib.contextmanager
+def _warnings_off():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns (no example fits)
+        yield
+
+
+def sdtw_candidates(session: str, label: str, stream: np.ndarray, fps: float,
+                    examples: list[np.ndarray]) -> list[Span]:
+    """End-to-end subsequence DTW: median over examples of the matching functions (best match
+    ending at each frame / example length), suppressed over ends; start = median path start."""
+    from dtaidistance.subsequence.dtw import subsequence_alignment
+
+    stream = np.ascontiguousarray(stream, dtype=np.float64)
+    aligned = [subsequence_alignment(np.ascontiguousarray(ex, dtype=np.float64), stream, use_c=True)
+               for ex in examples]
+    med = np.median(np.stack([a.matching_function() for a in aligned]), 0)
+    width = round(float(np.median([len(e) for e in examples])))
+    ends = np.arange(len(med))
+    keep = _suppress(ends, med, int(EXCLUSION * width))
+    lo = np.array([int(np.median([a.matching_function_startpoint(int(j)) for a in aligned])) for j in keep],
+                  dtype=np.int64)
+    return _spans(session, label, fps, lo, ends[keep] + 1, med[keep])
+
+
+# ------------------------------------------------------------------ kernel-only ablation
 
 
 def _resample(x: np.ndarray, n: int) -> np.ndarray:
@@ -63,29 +206,22 @@ def _resample(x: np.ndarray, n: int) -> np.ndarray:
 
 
 def mass_scores(sc: SessionScores, examples: list[np.ndarray]) -> torch.Tensor:
-    """``(S, L)``: −median over examples of the per-dimension-summed MASS distance / sqrt(l)."""
-    import stumpy
-
+    """``(S, L)``: −median over the resampled reduced examples of the MASS distance, passed segments."""
     stream = sc.reduction.frames.double().numpy()
     seg = sc.segmentation
     starts = seg.starts.numpy()
     out = torch.full(sc.passed.shape, torch.nan, dtype=torch.float64)
-    for li, l in enumerate(seg.lengths.tolist()):
-        rows = np.flatnonzero(sc.passed[:, li].numpy() & (starts + l <= len(stream)))
-        if not len(rows):
-            continue
-        dist = np.zeros((len(examples), len(stream) - l + 1))
-        for e, ex in enumerate(examples):
-            q = _resample(ex, l)
-            for d in range(stream.shape[1]):
-                # a constant window or query has no z-normalised shape: the largest distance
-                dist[e] += np.nan_to_num(stumpy.mass(q[:, d], stream[:, d]), nan=2 * np.sqrt(l), posinf=2 * np.sqrt(l))
-        out[rows, li] = torch.from_numpy(-np.median(dist[:, starts[rows]], 0) / np.sqrt(l))
+    with _one_numba_thread():
+        for li, l in enumerate(seg.lengths.tolist()):
+            rows = np.flatnonzero(sc.passed[:, li].numpy() & (starts + l <= len(stream)))
+            if len(rows):
+                dist = np.stack([_mass_profile(_resample(ex, l), stream) for ex in examples])
+                out[rows, li] = torch.from_numpy(-np.median(dist[:, starts[rows]], 0))
     return out
 
 
 def dtw_scores(sc: SessionScores, examples: list[np.ndarray]) -> torch.Tensor:
-    """``(S, L)``: −median over examples of DTW² / (l + n_e), on the passed segments only."""
+    """``(S, L)``: −median over reduced examples of DTW² / (l + n_e), on the passed segments only."""
     from dtaidistance import dtw_ndim
 
     stream = np.ascontiguousarray(sc.reduction.frames.double().numpy())
@@ -102,86 +238,163 @@ def dtw_scores(sc: SessionScores, examples: list[np.ndarray]) -> torch.Tensor:
     return out
 
 
-def protocol(scores: dict[str, SessionScores], matrices: dict[str, torch.Tensor] | None, truth, label: str,
+# ------------------------------------------------------------------ protocol
+
+
+def protocol(cands: dict[str, list[Span]], durations: dict[str, float], truth: list[Span], label: str,
              tune: list[str], search: list[str]) -> tuple[PRF, PRF, float]:
     """CV threshold on ``tune``, F on ``search``: (tune CV PRF, search PRF, threshold)."""
-    def cands(name):
-        return candidate_spans(scores[name], contrast=False, score=None if matrices is None else matrices[name])
-
-    tune_c = [c for n in tune for c in cands(n)]
     target = [s for s in truth if s.label == label and s.session in set(tune)]
-    fit = fit_threshold(tune_c, target, {n: scores[n].duration for n in tune})
-    det = [d for n in search for d in apply_threshold(cands(n), fit.threshold)]
+    fit = fit_threshold([c for n in tune for c in cands[n]], target, {n: durations[n] for n in tune})
+    det = [d for n in search for d in apply_threshold(cands[n], fit.threshold)]
     return fit.test, precision_recall_f(det, truth, label, search), fit.threshold
 
 
-def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str]) -> dict:
+def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
+               ablation: bool = True, tg_options: dict | None = None) -> dict:
+    """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
-    row = {"label": label, "prf": {}, "tune": {}, "time": {}}
-    base = None
-    for method, sigma in (("tg", "median"), ("tg σ=0.1", 0.1)):
+    row = {"label": label, "prf": {}, "tune": {}, "time": {}, "n_candidates": {}}
+
+    def record(method, cands, durations, seconds):
+        row["tune"][method], row["prf"][method], _ = protocol(cands, durations, truth, label, tune, search)
+        row["time"][method] = seconds
+        row["n_candidates"][method] = sum(len(cands[n]) for n in names)
+
+    for method, contrast in (("tg", False), ("tg+contrast", True)):
         t0 = time.perf_counter()
-        r = GestureRetriever.default(sigma=sigma).fit(corpus, corpus / "examples.csv", label, region)
+        r = _retriever(tg_options).fit(corpus, corpus / "examples.csv", label, region)
+        scores = {n: r.score_session(n, contrast=contrast) for n in names}
+        cands = {n: candidate_spans(scores[n], contrast=contrast) for n in names}
+        record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
+        if not contrast:
+            base, base_scores = r, scores
+
+    # the peers see the corpus-z-normalised angles (the retriever's ZNorm), unreduced
+    streams = {n: base._region(n) for n in names}
+    durations = {n: len(x) / fps for n, (x, fps) in streams.items()}
+    examples = []
+    for s in base.examples_:
+        x, fps = base._region(s.session)
+        examples.append(x[round(s.start * fps):round(s.end * fps)].double().numpy())
+    for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
+        t0 = time.perf_counter()
+        cands = {n: fn(n, label, streams[n][0].double().numpy(), streams[n][1], examples) for n in names}
+        record(method, cands, durations, time.perf_counter() - t0)
+
+    for method, options in TG_VARIANTS.items():
+        t0 = time.perf_counter()
+        r = _retriever({**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label, region)
         scores = {n: r.score_session(n, contrast=False) for n in names}
-        row["time"][method] = time.perf_counter() - t0
-        row["tune"][method], row["prf"][method], _ = protocol(scores, None, truth, label, tune, search)
-        base = base or (r, scores)
-    r, scores = base
-    examples = _examples(r)
-    for method, fn in (("MASS", mass_scores), ("DTW", dtw_scores)):
-        t0 = time.perf_counter()
-        mats = {n: fn(scores[n], examples) for n in names}
-        row["time"][method] = time.perf_counter() - t0
-        row["tune"][method], row["prf"][method], _ = protocol(scores, mats, truth, label, tune, search)
+        cands = {n: candidate_spans(scores[n], contrast=False) for n in names}
+        record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
+
+    row["peer_inputs"] = (streams, durations, examples)  # for the exclusion-zone sweep (popped by main)
+    if ablation:
+        reduced = [base.example_frames_[i, :n].double().numpy() for i, n in enumerate(base.example_lengths_.tolist())]
+        for method, fn in (("MASS-seg", mass_scores), ("DTW-seg", dtw_scores)):
+            t0 = time.perf_counter()
+            cands = {n: candidate_spans(base_scores[n], contrast=False, score=fn(base_scores[n], reduced))
+                     for n in names}
+            record(method, cands, {n: base_scores[n].duration for n in names}, time.perf_counter() - t0)
     row["n_truth"] = row["prf"]["tg"].n_truth
-    row["candidates"] = sum(int(scores[n].passed.sum()) for n in names)
+    row["passed"] = sum(int(base_scores[n].passed.sum()) for n in names)
     return row
 
 
-def table(corpus: str, rows: list[dict]) -> str:
-    out = ["| corpus | gesture | search truth | F tg (P / R) | F tg σ=0.1 | F MASS | F DTW | margin tg − best peer "
-           "| tune CV F tg / MASS / DTW | seconds tg / σ=0.1 / MASS / DTW |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+def exclusion_sweep(rows: list[dict], inputs: dict, corpus: Path, tune: list[str], search: list[str],
+                    zones=(0.25, 1.0)) -> dict[float, dict[str, tuple[float, float]]]:
+    """Mean (tune CV F, search F) of the end-to-end peers at other exclusion zones (fractions of the
+    median example length; 0.25 is stumpy's own default for its matrix profiles)."""
+    global EXCLUSION
+    truth = read_csv(corpus / "truth.csv")
+    out, default = {}, EXCLUSION
+    try:
+        for zone in zones:
+            EXCLUSION = zone
+            res = {"MASS": [], "sDTW": []}
+            for r in rows:
+                streams, durations, examples = inputs[r["label"]]
+                for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
+                    cands = {n: fn(n, r["label"], x.double().numpy(), fps, examples) for n, (x, fps) in streams.items()}
+                    t, f, _ = protocol(cands, durations, truth, r["label"], tune, search)
+                    res[method].append((t.f, f.f))
+            out[zone] = {m: tuple(np.mean(v, 0).tolist()) for m, v in res.items()}
+    finally:
+        EXCLUSION = default
+    return out
+
+
+# ------------------------------------------------------------------ tables
+
+
+def _fmt(x: float, digits: int) -> str:
+    return f"{x:.{digits}f}"
+
+
+def _mean(rows, m):
+    return float(np.mean([r["prf"][m].f for r in rows]))
+
+
+def table(corpus: str, rows: list[dict], methods: tuple[str, ...], peers: tuple[str, ...]) -> str:
+    """One markdown table: F per method, tg's margin over the best peer, tune CV F, seconds."""
+    head = " | ".join(f"F {m}" for m in methods)
+    out = [(f"| corpus | gesture | search truth | {head} | margin tg − best peer | tune CV F "
+            f"{' / '.join(methods)} | seconds {' / '.join(methods)} |"),
+           "|---|---|---|" + "---|" * len(methods) + "---|---|---|"]
     for r in rows:
-        p, f = r["prf"], {m: r["prf"][m].f for m in METHODS}
-        margin = f["tg"] - max(f["MASS"], f["DTW"])
-        t = r["time"]
-        out.append(f"| {corpus} | {r['label']} | {r['n_truth']} | {f['tg']:.2f} ({p['tg'].precision:.2f} / "
-                   f"{p['tg'].recall:.2f}) | {f['tg σ=0.1']:.2f} | {f['MASS']:.2f} | {f['DTW']:.2f} | {margin:+.2f} "
-                   f"| {r['tune']['tg'].f:.2f} / {r['tune']['MASS'].f:.2f} / {r['tune']['DTW'].f:.2f} "
-                   f"| {t['tg']:.0f} / {t['tg σ=0.1']:.0f} / {t['MASS']:.0f} / {t['DTW']:.0f} |")
+        p = r["prf"]
+        cells = " | ".join(f"{p[m].f:.2f} ({p[m].precision:.2f} / {p[m].recall:.2f})" for m in methods)
+        margin = p["tg"].f - max(p[m].f for m in peers)
+        out.append(f"| {corpus} | {r['label']} | {r['n_truth']} | {cells} | {margin:+.2f} "
+                   f"| {' / '.join(_fmt(r['tune'][m].f, 2) for m in methods)} "
+                   f"| {' / '.join(_fmt(r['time'][m], 0) for m in methods)} |")
     if rows:
-        mean = {m: float(np.mean([r["prf"][m].f for r in rows])) for m in METHODS}
-        margin = mean["tg"] - max(mean["MASS"], mean["DTW"])
-        tt = {m: sum(r["time"][m] for r in rows) for m in METHODS}
-        out.append(f"| {corpus} | **mean** | | **{mean['tg']:.3f}** | {mean['tg σ=0.1']:.3f} | {mean['MASS']:.3f} "
-                   f"| {mean['DTW']:.3f} | {margin:+.3f} | | {tt['tg']:.0f} / {tt['tg σ=0.1']:.0f} / {tt['MASS']:.0f} "
-                   f"/ {tt['DTW']:.0f} |")
+        mean = {m: _mean(rows, m) for m in methods}
+        margin = mean["tg"] - max(mean[m] for m in peers)
+        tune = " / ".join(f"{np.mean([r['tune'][m].f for r in rows]):.2f}" for m in methods)
+        out.append(f"| {corpus} | **mean** | {sum(r['n_truth'] for r in rows)} | "
+                   + " | ".join(f"**{mean[m]:.3f}**" for m in methods)
+                   + f" | **{margin:+.3f}** | {tune} | {' / '.join(_fmt(sum(r['time'][m] for r in rows), 0) for m in methods)} |")
     return "\n".join(out)
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="one Bandai target (wave_right) and one synthetic gesture (nod)")
-    p.add_argument("--work", type=Path, default=Path("/tmp/torchgesture-peers"),
-                   help="where the corpora are built (kept between runs)")
-    p.add_argument("--bandai-root", default=os.environ.get("TORCHGESTURE_DATA", str(ROOT.parent / "shared" / "data"))
-                   + "/bandai-namco")
-    p.add_argument("--minutes", type=float, default=10.0, help="synthetic corpus length")
-    p.add_argument("--seed", type=int, default=1, help="synthetic corpus seed")
-    p.add_argument("--corpora", nargs="+", default=["bandai", "synthetic"], choices=["bandai", "synthetic"])
-    p.add_argument("--targets", nargs="+", default=None, help="only these target labels")
-    args = p.parse_args(argv)
+def variants_table(results: dict) -> str:
+    """Search F (tune CV F) of tg and each variant, per target and mean."""
+    names = ("tg",) + tuple(TG_VARIANTS)
+    out = ["| corpus | gesture | " + " | ".join(f"tg {n}" if n != "tg" else "tg (default)" for n in names) + " |",
+           "|---|---|" + "---|" * len(names)]
+    for title, rows in results.values():
+        for r in rows:
+            out.append(f"| {title} | {r['label']} | "
+                       + " | ".join(f"{r['prf'][n].f:.2f} ({r['tune'][n].f:.2f})" for n in names) + " |")
+        if rows:
+            out.append(f"| {title} | **mean** | " + " | ".join(
+                f"**{_mean(rows, n):.3f}** ({np.mean([r['tune'][n].f for r in rows]):.3f})" for n in names) + " |")
+    return "\n".join(out)
+
+
+def verdict(bandai: list[dict]) -> tuple[bool, str]:
+    """Whether tg beats both end-to-end peers by ≥ 0.1 mean F on the Bandai-Namco streams."""
+    mean = {m: _mean(bandai, m) for m in E2E}
+    margin = mean["tg"] - max(mean["MASS"], mean["sDTW"])
+    met = margin >= 0.1
+    return met, (f"**{'Met' if met else 'Not met'}.** On the {len(bandai)} Bandai-Namco targets the mean search F is "
+                 f"{mean['tg']:.3f} for torchgesture (default, no contrast; {mean['tg+contrast']:.3f} with contrast) "
+                 f"against {mean['MASS']:.3f} for STUMPY MASS and {mean['sDTW']:.3f} for subsequence DTW "
+                 f"(dtaidistance), end to end: a margin of {margin:+.3f} over the better peer "
+                 f"(goal: ≥ +0.1).")
+
+
+# ------------------------------------------------------------------ main
+
+
+def _corpora(args) -> list[tuple[str, str, Path, list[str], list[str], list[tuple[str, str]]]]:
     from torchgesture.datasets.bandai import build_bandai_corpus
     from torchgesture.datasets.synthetic import make_corpus, read_splits
 
-    args.work.mkdir(parents=True, exist_ok=True)
-    import stumpy
-
-    stumpy.mass(np.arange(4.0), np.sin(np.arange(64.0)))  # compile numba now, not inside the first timing
-    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average "
-          f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}; torch {torch.__version__}\n")
+    out = []
     for name in args.corpora:
         if name == "bandai":
             corpus = args.work / "bandai"
@@ -194,6 +407,7 @@ def main(argv=None) -> None:
             tune = [n for n in stems if n.startswith("bandai_tune")]
             search = [n for n in stems if n.startswith("bandai_search")]
             targets = [(t, "hands") for t in (["wave_right"] if args.quick else BANDAI_TARGETS)]
+            title = "Bandai-Namco"
         else:
             corpus = args.work / f"synthetic-{args.minutes:g}min-seed{args.seed}"
             if not (corpus / "truth.csv").exists():
@@ -202,15 +416,282 @@ def main(argv=None) -> None:
             tune = sorted(n for n, s in splits.items() if s == "tune")
             search = sorted(n for n, s in splits.items() if s == "search")
             targets = SYNTH_TARGETS[:1] if args.quick else SYNTH_TARGETS
+            title = f"synthetic {args.minutes:g} min seed {args.seed}"
         targets = [t for t in targets if args.targets is None or t[0] in args.targets]
-        rows = []
+        out.append((name, title, corpus, tune, search, targets))
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true",
+                   help="one Bandai target (wave_right) and one synthetic gesture (nod); writes no docs")
+    p.add_argument("--work", type=Path, default=Path("/tmp/torchgesture-peers"),
+                   help="where the corpora are built (kept between runs)")
+    p.add_argument("--bandai-root", default=os.environ.get("TORCHGESTURE_DATA", str(ROOT.parent / "shared" / "data"))
+                   + "/bandai-namco")
+    p.add_argument("--minutes", type=float, default=10.0, help="synthetic corpus length")
+    p.add_argument("--seed", type=int, default=1, help="synthetic corpus seed")
+    p.add_argument("--corpora", nargs="+", default=["bandai", "synthetic"], choices=["bandai", "synthetic"])
+    p.add_argument("--targets", nargs="+", default=None, help="only these target labels (writes no docs)")
+    p.add_argument("--no-ablation", action="store_true", help="skip the kernel-only ablation")
+    p.add_argument("--tg-options", type=json.loads, default=None,
+                   help='JSON options for GestureRetriever.default(), e.g. \'{"sigma_factor": 2.0}\' (writes no docs)')
+    p.add_argument("--no-write", action="store_true", help="print the tables only")
+    p.add_argument("--from-cache", action="store_true",
+                   help="rewrite the docs from the rows the last full (or --quick) run saved in --work, no scoring")
+    args = p.parse_args(argv)
+    cache = args.work / ("peers_rows_quick.pkl" if args.quick else "peers_rows.pkl")
+    if args.from_cache:
+        with open(cache, "rb") as f:
+            saved = pickle.load(f)
+        write_docs(saved["results"], saved["machine"], saved.get("sweep"))
+        return
+    args.work.mkdir(parents=True, exist_ok=True)
+    import stumpy
+
+    with _one_numba_thread():
+        stumpy.mass(np.arange(4.0), np.sin(np.arange(64.0)))  # compile numba now, not inside the first timing
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average {load}"
+    print(f"{machine}; torch {torch.__version__}, stumpy {stumpy.__version__}\n", flush=True)
+    results, sweep = {}, None
+    for name, title, corpus, tune, search, targets in _corpora(args):
+        rows, inputs = [], {}
         for label, region in targets:
-            rows.append(run_target(corpus, label, region, tune, search))
-            f = {m: rows[-1]["prf"][m].f for m in METHODS}
-            print(f"{name} {label}: " + ", ".join(f"{m} F {v:.2f}" for m, v in f.items())
-                  + f" ({rows[-1]['candidates']} passed segments)", file=sys.stderr, flush=True)
-        print(table("Bandai-Namco" if name == "bandai" else f"synthetic {args.minutes:g} min seed {args.seed}", rows)
-              + "\n", flush=True)
+            rows.append(run_target(corpus, label, region, tune, search, not args.no_ablation, args.tg_options))
+            r = rows[-1]
+            inputs[label] = r.pop("peer_inputs")
+            print(f"{name} {label}: " + ", ".join(f"{m} F {v.f:.2f} ({r['time'][m]:.0f} s)"
+                                                  for m, v in r["prf"].items()), file=sys.stderr, flush=True)
+            results[name] = (title, rows)
+            if not (args.targets or args.tg_options):
+                with open(cache, "wb") as f:  # keep the rows so far: --from-cache rewrites the docs
+                    pickle.dump({"results": results, "machine": machine, "sweep": sweep}, f)
+        if name == "bandai" and not args.quick:
+            t0 = time.perf_counter()
+            sweep = exclusion_sweep(rows, inputs, corpus, tune, search)
+            print(f"exclusion sweep {sweep} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+            with open(cache, "wb") as f:
+                pickle.dump({"results": results, "machine": machine, "sweep": sweep}, f)
+        print(table(title, rows, E2E, ("MASS", "sDTW")) + "\n", flush=True)
+        if not args.no_ablation:
+            print(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) + "\n", flush=True)
+    if args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or len(results) < 2:
+        return
+    write_docs(results, machine, sweep)
+
+
+PROTOCOL = """\
+Every method turns each session into scored candidate spans (seconds of the original stream;
+torchgesture's never overlap, the peers' starts/ends are at least the exclusion zone apart). The decision threshold is fitted by the same 3-fold cross-validation on the
+3 tune sessions (`torchgesture.retrieval.fit_threshold`, folds = sessions, threshold = mean of the
+fold thresholds) and F is measured on the held-out search sessions with the paper's overlap rule
+(`torchgesture.evaluate.precision_recall_f`). "tune CV F" is the pooled F of the CV test folds.
+
+**End to end** — each method as a user would run it:
+
+- **tg**: `GestureRetriever.default()` (LBG-VQ reduction, multi-scale segments, one-class
+  prefilter, median DTAK with σ = median rule, suppression; contrast off, the default).
+  **tg+contrast**: the same with `contrast=True` (a segment closer, by median DTAK, to another
+  gesture's examples is dropped).
+- **MASS** (STUMPY `stumpy.mass`): the corpus-z-normalised, *unreduced* stream at its own frame
+  rate; each example at its own length `m_e`. The per-dimension z-normalised distance profiles are
+  combined as `sqrt(mean_d d_d² / m_e)` (= `sqrt(2 (1 − mean_d ρ_d))`, ρ the Pearson correlation
+  of the window with the example, so example lengths compare); median over the examples at each
+  start (profiles aligned by start; an example that no longer fits before the end is left out);
+  a match spans `[start, start + median m_e)`; greedy suppression with an exclusion zone of half
+  the median example length (starts closer than that compete, the nearest match wins, the usual
+  matrix-profile rule); score = −distance. Constant windows get stumpy's distance (`sqrt(m)`).
+- **sDTW** (dtaidistance `subsequence.dtw.subsequence_alignment(example, stream, use_c=True)`,
+  n-dimensional, squared-Euclidean frame cost, default penalty 0.1): its matching function is the
+  DTW distance of the best match *ending* at each frame divided by the example length
+  (`sqrt(cost) / m_e`); median over examples at each end; the same exclusion-zone suppression over
+  the ends; a kept end's start is the median over the examples of the start of their best warping
+  path ending there (`matching_function_startpoint`); score = −distance.
+
+**Ablation** — kernel only, *given torchgesture's segments and prefilter*: MASS and DTW score
+torchgesture's own reduced streams, multi-scale segments and prefilter survivors
+(`SessionScores.passed`), and their `(S, L)` matrix goes through torchgesture's suppression
+(`candidate_spans(..., contrast=False, score=M)`), so only the segment score differs.
+**MASS-seg**: each reduced example is linearly resampled to every segment length and scored with
+the same combined MASS distance (−median over examples). **DTW-seg**:
+`dtw_ndim.distance(segment, example, use_c=True)`, score −median_e d² / (l + n_e).
+
+Corpora: the Bandai-Namco streams of `build_bandai_corpus(out, root, seed=0)` (real optical mocap,
+30 fps; 6 example clips per target, 3 tune + 3 search streams of 4–5.5 min with 129 distractor
+clips; hands region, 12-D; truth = the whole target clip) and the synthetic corpus
+`make_corpus(minutes=10, seed=1)` (tune/search from `splits.csv`). All methods use the same
+example spans (`examples.csv`, the target's label only; contrast also uses the other labels)."""
+
+
+def _summary(results: dict) -> str:
+    out = [("| corpus | targets | F tg | F tg+contrast | F MASS | F sDTW | margin tg − best peer "
+            "| ablation: F MASS-seg / DTW-seg |"), "|---|---|---|---|---|---|---|---|"]
+    for title, rows in results.values():
+        m = {k: _mean(rows, k) for k in E2E + ABLATION}
+        out.append(f"| {title} | {len(rows)} | {m['tg']:.3f} | {m['tg+contrast']:.3f} | {m['MASS']:.3f} "
+                   f"| {m['sDTW']:.3f} | {m['tg'] - max(m['MASS'], m['sDTW']):+.3f} "
+                   f"| {m['MASS-seg']:.3f} / {m['DTW-seg']:.3f} |")
+    return "\n".join(out)
+
+
+def _losses(rows: list[dict]) -> str:
+    """Per target, which end-to-end peer beats tg and by how much."""
+    parts = []
+    for r in rows:
+        f = {m: r["prf"][m].f for m in E2E}
+        best = max(("MASS", "sDTW"), key=lambda m: f[m])
+        parts.append(f"{r['label']} {f['tg']:.2f} vs {best} {f[best]:.2f} ({f['tg'] - f[best]:+.2f})")
+    return "; ".join(parts)
+
+
+def _reading(results: dict) -> str:
+    """What the tables say, with their numbers."""
+    b = {r["label"]: r for r in results["bandai"][1]} if "bandai" in results else {}
+    sy = results["synthetic"][1] if "synthetic" in results else []
+    if not b or not sy:
+        return ""
+
+    def f(label, m):
+        return f"{b[label]['prf'][m].f:.2f}"
+
+    mean = {m: _mean(results["bandai"][1], m) for m in E2E + ABLATION + tuple(TG_VARIANTS)}
+    tune = {m: float(np.mean([r["tune"][m].f for r in results["bandai"][1]])) for m in mean}
+    smean = {m: _mean(sy, m) for m in mean}
+    stune = {m: float(np.mean([r["tune"][m].f for r in sy])) for m in mean}
+    best = max((m for m in TG_VARIANTS if m.startswith("σ")), key=lambda m: tune[m] + stune[m])
+    return f"""\
+- **Waves** are found by every method but MASS (tg / sDTW / MASS: wave_both {f('wave_both', 'tg')} /
+  {f('wave_both', 'sDTW')} / {f('wave_both', 'MASS')}, wave_left {f('wave_left', 'tg')} / {f('wave_left', 'sDTW')} /
+  {f('wave_left', 'MASS')}, wave_right {f('wave_right', 'tg')} / {f('wave_right', 'sDTW')} / {f('wave_right', 'MASS')}).
+  MASS z-normalises every dimension of every window, so the angles of the arm that does not move
+  (noise around a pose) weigh as much as the waving arm's.
+- **bye** is poor for everyone (tg {f('bye', 'tg')}, sDTW {f('bye', 'sDTW')}, MASS {f('bye', 'MASS')}): a `bye` clip is a
+  right-hand wave, so detections land on `wave_right` clips, which count as false; contrast removes
+  the true ones too ({f('bye', 'tg+contrast')}). **guide** (15 acting styles) is where tg loses most:
+  {f('guide', 'tg')} against sDTW {f('guide', 'sDTW')}.
+- **The kernel, not the segments, makes the difference to DTW**: given torchgesture's segments,
+  prefilter and suppression, DTW scores {mean['DTW-seg']:.3f} mean F on Bandai-Namco (end to end
+  {mean['sDTW']:.3f}; tg {mean['tg']:.3f}); guide {f('guide', 'DTW-seg')} vs tg {f('guide', 'tg')}, wave_right {f('wave_right', 'DTW-seg')} vs
+  {f('wave_right', 'tg')}. MASS gains from torchgesture's segments on Bandai-Namco ({mean['MASS']:.3f} → {mean['MASS-seg']:.3f}).
+- **Variants** (chosen on the tune CV F of both corpora, then read on search): a wider kernel helps a
+  little on both corpora — the best, {best}: tune CV F {tune['tg']:.3f} → {tune[best]:.3f} (Bandai-Namco), {stune['tg']:.3f} →
+  {stune[best]:.3f} (synthetic); search F {mean['tg']:.3f} → {mean[best]:.3f} and {smean['tg']:.3f} → {smean[best]:.3f}. With
+  σ a few times the median frame distance the kernel `exp(−d²/2σ²) ≈ 1 − d²/2σ²` is in its linear
+  regime, DTAK ranks segments like a squared-cost DTW, and a wider σ no longer changes the ranking
+  (σ×4 and σ×8 agree on Bandai-Namco). It closes at most {mean[best] - mean['tg']:+.3f} of the {max(mean['MASS'], mean['sDTW']) - mean['tg']:.3f}
+  gap to sDTW, so no default was changed here (a default change for a gain this size wants more
+  corpora or seeds than these). Appending frame velocities finds the synthetic head gestures (nod
+  {sy[0]['prf']['+velocity'].f:.2f}, shake {sy[1]['prf']['+velocity'].f:.2f}; they are velocity bursts on a drifting posture) but loses the synthetic
+  hand gestures and the Bandai-Namco waves (mean {mean['+velocity']:.3f} / {smean['+velocity']:.3f}): not a
+  default either.
+- **Noise**: the synthetic search split is one session with {sum(r['n_truth'] for r in sy)} target gestures in all (1–5 per
+  gesture), so one detection moves a synthetic F by up to 0.3–0.5; the Bandai-Namco search streams hold
+  {sum(r['n_truth'] for r in results['bandai'][1])}. The tune CV F (3 sessions per corpus) is the steadier number."""
+
+
+def _sweep_text(results: dict, sweep: dict | None) -> str:
+    if not sweep or "bandai" not in results:
+        return ""
+    rows = results["bandai"][1]
+    zones = {EXCLUSION: {m: (float(np.mean([r["tune"][m].f for r in rows])), _mean(rows, m)) for m in ("MASS", "sDTW")},
+             **sweep}
+    best = [max(v["MASS"][1], v["sDTW"][1]) for v in zones.values()]
+    lo, hi = min(best), max(best)
+    out = ["## Peers' exclusion zone", "",
+           ("Mean F on Bandai-Namco of the end-to-end peers with other exclusion zones (fraction of the median "
+            "example length; 0.25 is stumpy's default for its matrix profiles), search F with the tune CV F in "
+            f"brackets; tg: {_mean(rows, 'tg'):.3f}. A zone shorter than the matches lets two matches overlap one "
+            "truth span, which the overlap rule counts as two true positives (tg's detections never overlap); "
+            f"the better peer's search F ranges over {lo:.3f}–{hi:.3f} across the zones."), "",
+           "| exclusion zone | MASS | sDTW |", "|---|---|---|"]
+    for z in sorted(zones):
+        v = zones[z]
+        out.append(f"| {z:g}{' (used above)' if z == EXCLUSION else ''} | {v['MASS'][1]:.3f} ({v['MASS'][0]:.3f}) "
+                   f"| {v['sDTW'][1]:.3f} ({v['sDTW'][0]:.3f}) |")
+    return "\n".join(out)
+
+
+def write_docs(results: dict, machine: str, sweep: dict | None = None) -> None:
+    """``docs/results-peers.md`` (everything) and the ``peers`` section of ``docs/results.md``."""
+    from benchmarks._results import write_section
+    from torchgesture.io._atomic import atomic_path
+
+    bandai = results.get("bandai", ("", []))[1]
+    met, words = verdict(bandai)
+    today = datetime.date.today().isoformat()
+    e2e = "\n\n".join(table(title, rows, E2E, ("MASS", "sDTW")) for title, rows in results.values())
+    abl = "\n\n".join(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) for title, rows in results.values())
+    totals = "\n".join(f"- {title}: " + ", ".join(f"{m} {sum(r['time'][m] for r in rows):.0f} s"
+                                                   for m in E2E + ABLATION[1:] + tuple(TG_VARIANTS))
+                       for title, rows in results.values())
+    page = f"""# Retrieval vs query-by-example peers (STUMPY MASS, dtaidistance subsequence DTW)
+
+Generated by `python benchmarks/retrieval_peers.py` on {today} ({machine} at the start: a shared
+machine, the other engineers' jobs ran alongside, so wall times are inflated and noisy). Do not edit
+by hand: rerun the script (`--quick` for one target per corpus, no files written).
+
+## Verdict
+
+{words}
+
+Per Bandai-Namco target (tg vs the better end-to-end peer): {_losses(bandai)}.
+
+{_summary(results)}
+
+{_reading(results)}
+
+## Protocol
+
+{PROTOCOL}
+
+## End to end
+
+Search-session F (precision / recall) at the CV threshold; margin = F tg − the better of MASS and
+sDTW; seconds = wall time per method for the whole target (fit + score + suppress all 6 sessions;
+for tg+contrast including the DTAK against every other gesture's examples).
+
+{e2e}
+
+## Ablation: kernel only, given torchgesture's segments and prefilter
+
+Same segments, prefilter survivors and suppression for all three; only the score of a segment
+differs (tg is the same run as above).
+
+{abl}
+
+## Retriever variants tried (can a principled change widen the margin?)
+
+Search F at the CV threshold, tune CV F in brackets (the variant would be chosen on the tune
+columns and the synthetic corpus, then confirmed on search): `σ×2`, `σ×4`, `σ×8` = the median-rule kernel
+width times 2 / 4 / 8 (`GestureRetriever.default(sigma_factor=...)`); `+velocity` = the frame
+velocities (central differences of the unwrapped angles) appended to the angles as features,
+z-normalised with them (a subclass in this script, not a toolkit option). No default was changed:
+see the verdict.
+
+{variants_table(results)}
+
+{_sweep_text(results, sweep)}
+
+## Timings (wall seconds, summed over the targets)
+
+{totals}
+"""
+    with atomic_path(ROOT / "docs" / "results-peers.md") as tmp:
+        tmp.write_text(page)
+    write_section("peers", f"""## Against query-by-example peers (issue #3a)
+
+`python benchmarks/retrieval_peers.py` — details, protocol and per-target tables in
+[Retrieval vs peers](results-peers.md). Mean search F at the CV threshold; the peers run end to end
+(STUMPY MASS and dtaidistance subsequence DTW on the unreduced z-normalised streams, median over the
+examples, exclusion-zone suppression, same threshold CV and F); the ablation gives them
+torchgesture's segments and prefilter.
+
+{_summary(results)}
+
+{words}""")
+    print(f"wrote docs/results-peers.md and the 'peers' section of docs/results.md (goal {'met' if met else 'not met'})")
 
 
 if __name__ == "__main__":

@@ -11,10 +11,12 @@ import pytest
 import torch
 
 from torchgesture.dbn import (
+    DEFAULT_SMOOTHING,
     ConstrainedDBN,
     SlerpSmooth,
     forward_backward,
     gaussian_log_prob,
+    sample_paths,
     slerp_smooth,
     viterbi,
 )
@@ -161,14 +163,37 @@ def test_forward_backward_matches_enumeration(tiny_batch, backend):
     assert only_ll.gamma is None and only_ll.xi is None
 
 
-def test_viterbi_matches_enumeration(tiny_batch):
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_viterbi_matches_enumeration(tiny_batch, backend):
     log_b, cons, lengths, prior, A = tiny_batch
-    paths, log_prob = viterbi(log_b, cons, lengths, prior, A)
+    paths, log_prob = viterbi(log_b, cons, lengths, prior, A, backend=backend)
     for b, n in enumerate(lengths.tolist()):
         _, _, _, best, best_lp = brute_force(log_b[b, :n], cons[b, :n], prior, A)
         assert paths[b, :n].tolist() == list(best)
         assert (paths[b, n:] == 0).all()
         assert math.isclose(float(log_prob[b]), best_lp, rel_tol=1e-12)
+
+
+def test_sampled_paths_follow_the_posterior(tiny_batch):
+    from torchgesture.dbn.inference import _fb_numba, _forward_torch
+
+    log_b, cons, lengths, prior, A = tiny_batch
+    n = 3000
+    rep = lambda x: x.repeat(n, *([1] * (x.ndim - 1)))
+    paths = sample_paths(rep(log_b), rep(cons), rep(lengths), prior, A, torch.Generator().manual_seed(0))
+    for b, T in enumerate(lengths.tolist()):
+        _, gamma, _, _, _ = brute_force(log_b[b, :T], cons[b, :T], prior, A)
+        mine = paths[b::3, :T]
+        freq = torch.nn.functional.one_hot(mine, 3).double().mean(0)
+        torch.testing.assert_close(freq, gamma, rtol=0, atol=0.04)  # 3000 draws: 4 sigma ~ 0.036
+        assert (paths[b::3, T:] == 0).all()
+        # every sampled transition is possible
+        for t in range(1, T):
+            assert (A[cons[b, t], mine[:, t - 1], mine[:, t]] > 0).all()
+    # the torch forward pass (other devices) gives the kernel's filtered alphas
+    g = cons.clone()
+    alpha = _fb_numba(log_b, g, lengths, prior, A, False)[0]
+    torch.testing.assert_close(_forward_torch(log_b, g, prior, A)[0], alpha[0], rtol=1e-10, atol=1e-12)
 
 
 def test_backends_agree_on_a_larger_batch():
@@ -184,6 +209,12 @@ def test_backends_agree_on_a_larger_batch():
     torch.testing.assert_close(a.log_likelihood, b.log_likelihood, rtol=1e-12, atol=1e-9)
     torch.testing.assert_close(a.gamma, b.gamma, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(a.xi, b.xi, rtol=1e-9, atol=1e-9)
+    pa, la = viterbi(log_b, cons, lengths, prior, A, backend="numba")
+    pb, lb = viterbi(log_b, cons, lengths, prior, A, backend="torch")
+    assert torch.equal(pa, pb)
+    torch.testing.assert_close(la, lb, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="backend"):
+        viterbi(log_b, cons, lengths, prior, A, backend="cuda")
     # batch consistency: each sequence alone gives the same answer
     for i in (0, 3, 5):
         n = int(lengths[i])
@@ -351,14 +382,19 @@ def test_synthesize_speaking_mask_and_outputs(planted_model):
     speaking = torch.ones(s[0].shape[0], dtype=torch.bool)
     speaking[:20] = False
     speaking[60:70] = False
-    out = model.synthesize(s[0], c[0], speaking=speaking, smoothing=0)
+    out = model.synthesize(s[0], c[0], speaking=speaking, method="mmse", smoothing=0)
     torch.testing.assert_close(out[~speaking], model.mean_posture_.float().expand(30, DM))
     # the MMSE estimate is a convex combination of the motion means
     lo, hi = model.motion_mean_.min(0).values.float(), model.motion_mean_.max(0).values.float()
     assert ((out >= lo - 1e-4) & (out <= hi + 1e-4)).all()
-    vit = model.synthesize(s[0], c[0], speaking=speaking, method="viterbi", smoothing=0)
+    vit = model.synthesize(s[0], c[0], speaking=speaking, smoothing=0)  # Viterbi, the default
+    assert torch.equal(vit, model.synthesize(s[0], c[0], speaking=speaking, method="viterbi", smoothing=0))
     rows = vit[speaking]
     assert (torch.cdist(rows.double(), model.motion_mean_).min(1).values < 1e-4).all()
+    drawn = model.synthesize(s[0], c[0], speaking=speaking, method="sample", smoothing=0, seed=1)
+    assert (torch.cdist(drawn[speaking].double(), model.motion_mean_).min(1).values < 1e-4).all()
+    assert torch.equal(drawn, model.synthesize(s[0], c[0], speaking=speaking, method="sample", smoothing=0, seed=1))
+    torch.testing.assert_close(drawn[~speaking], out[~speaking])
     many = model.synthesize(s[:3], 1, smoothing=0)
     assert isinstance(many, list) and len(many) == 3
     torch.testing.assert_close(many[0], model.synthesize(s[0], 1, smoothing=0))
@@ -366,16 +402,19 @@ def test_synthesize_speaking_mask_and_outputs(planted_model):
 
 def test_synthesize_smooths_and_denormalises(planted_model):
     model, (s, _, _) = planted_model
-    raw = model.synthesize(s[1], 1, smoothing=0)
-    smooth = model.synthesize(s[1], 1)  # 0.1 s at the model's 30 fps
-    assert torch.diff(smooth, dim=0).abs().sum() < 0.7 * torch.diff(raw, dim=0).abs().sum()
+    raw = model.synthesize(s[1], 1, method="mmse", smoothing=0)
+    smooth = model.synthesize(s[1], 1, method="mmse")  # DEFAULT_SMOOTHING (0.03 s) at the model's 30 fps
+    torch.testing.assert_close(smooth, model.synthesize(s[1], 1, method="mmse", smoothing=DEFAULT_SMOOTHING))
+    # a jump between states becomes a ramp
+    assert torch.diff(smooth, dim=0).abs().max() < 0.8 * torch.diff(raw, dim=0).abs().max()
     assert (smooth - raw).abs().mean() < raw.std()
     normed = copy.deepcopy(model)
     normed.motion_norm = ZNorm().fit([torch.tensor([[0.0, 10.0, -5.0], [2.0, 30.0, -5.0]])])
-    torch.testing.assert_close(normed.synthesize(s[1], 1, smoothing=0), normed.motion_norm.inverse_transform(raw))
+    torch.testing.assert_close(normed.synthesize(s[1], 1, method="mmse", smoothing=0),
+                               normed.motion_norm.inverse_transform(raw))
     bare = copy.deepcopy(model)
     bare.fps = None
-    torch.testing.assert_close(bare.synthesize(s[1], 1), raw)  # no frame rate: not smoothed
+    torch.testing.assert_close(bare.synthesize(s[1], 1, method="mmse"), raw)  # no frame rate: not smoothed
     with pytest.raises(ValueError, match="frame rate"):
         bare.synthesize(s[1], 1, smoothing=0.1)
 
@@ -400,6 +439,17 @@ def test_slerp_smooth_properties():
     assert SlerpSmooth(fps=30)(step).shape == step.shape
     with pytest.raises(ValueError, match="3J"):
         slerp_smooth(torch.zeros(5, 4), fps=30)
+
+
+def test_slerp_smooth_compiled_matches_autograd_path():
+    # without grad the recursion runs compiled; with grad as torch ops: the same filter
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(200, 12, generator=g, dtype=torch.float64).cumsum(0) * 4
+    x[:, 1::3] = x[:, 1::3].clamp(-85, 85)
+    fast = slerp_smooth(x, fps=30, time_constant=0.1)
+    slow = slerp_smooth(x.clone().requires_grad_(), fps=30, time_constant=0.1).detach()
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-9)
+    assert (fast - x).abs().max() > 1.0  # it did smooth
 
 
 def test_slerp_smooth_gradcheck():
@@ -433,9 +483,17 @@ def test_save_load_round_trip(planted_model, tmp_path):
     assert back.log_likelihood(s, m, c) == model.log_likelihood(s, m, c)
 
 
-def test_load_errors(tmp_path):
+def test_load_errors(tmp_path, planted_model):
     with pytest.raises(FormatError, match="no such file"):
         ConstrainedDBN.load(tmp_path / "missing.pt")
+    model = copy.deepcopy(planted_model[0])
+    model.motion_norm = ZNorm().fit([torch.randn(20, DM)])
+    model.save(tmp_path / "m.pt")
+    payload = torch.load(tmp_path / "m.pt", weights_only=True)
+    payload["motion_norm"]["std"] = torch.zeros(DM)
+    torch.save(payload, tmp_path / "bad_norm.pt")
+    with pytest.raises(FormatError, match="bad_norm.pt.*motion_norm"):
+        ConstrainedDBN.load(tmp_path / "bad_norm.pt")
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"junk")
     with pytest.raises(FormatError, match="junk.pt"):
@@ -468,7 +526,7 @@ def test_input_errors(planted_model):
     with pytest.raises(ValueError, match="2 speech sequences but 1 motion"):
         ConstrainedDBN(2, 2).fit(s[:2], m[:1], c[:2])
     with pytest.raises(ValueError, match="method"):
-        model.synthesize(s[0], 0, method="sample")
+        model.synthesize(s[0], 0, method="bogus")
     with pytest.raises(ValueError, match="speaking mask"):
         model.synthesize(s[0], 0, speaking=torch.ones(3, dtype=torch.bool))
     with pytest.raises(RuntimeError, match="not fitted"):

@@ -1,7 +1,7 @@
 """Region features: corpus-wide z-normalisation and frame-rate conversion."""
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Iterable, Mapping
 
 import torch
 from torch import nn
@@ -24,6 +24,8 @@ class ZNorm(nn.Module):
     tensor([[0., 0.]])
     >>> z.inverse_transform(torch.tensor([[1.0, 0.0]]))
     tensor([[ 2., 10.]])
+    >>> ZNorm.from_dict(z.to_dict()).std_
+    tensor([1., 1.])
     """
 
     def __init__(self, eps: float = 1e-8):
@@ -50,9 +52,38 @@ class ZNorm(nn.Module):
         self.mean_, self.std_ = mean.float(), std.float()
         return self
 
-    def _check(self, x: torch.Tensor) -> None:
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        """The fitted statistics as ``{"mean": (D,), "std": (D,)}`` (copies): what a checkpoint
+        stores; :meth:`from_dict` reads it back."""
+        self._check_fitted()
+        return {"mean": self.mean_.clone(), "std": self.std_.clone()}
+
+    @classmethod
+    def from_dict(cls, state: Mapping[str, torch.Tensor]) -> "ZNorm":
+        """A fitted ``ZNorm`` from :meth:`to_dict`'s output.
+
+        Raises:
+            ValueError: a key is missing, or ``mean`` and ``std`` are not two ``(D,)`` tensors
+                with positive finite ``std``.
+        """
+        if not isinstance(state, Mapping) or not {"mean", "std"} <= set(state):
+            raise ValueError("a ZNorm state needs the keys 'mean' and 'std'")
+        mean, std = torch.as_tensor(state["mean"]), torch.as_tensor(state["std"])
+        if mean.ndim != 1 or mean.shape != std.shape or mean.numel() == 0:
+            raise ValueError(f"a ZNorm state needs 'mean' and 'std' of one shape (D,), got {tuple(mean.shape)} "
+                             f"and {tuple(std.shape)}")
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std > 0).all()):
+            raise ValueError("a ZNorm state needs a finite 'mean' and a finite, positive 'std'")
+        norm = cls()
+        norm.mean_, norm.std_ = mean.float(), std.float()
+        return norm
+
+    def _check_fitted(self) -> None:
         if self.mean_.numel() == 0:
             raise RuntimeError("ZNorm is not fitted; call fit() first")
+
+    def _check(self, x: torch.Tensor) -> None:
+        self._check_fitted()
         if x.shape[-1] != self.mean_.shape[0]:
             raise ValueError(f"expected last dimension {self.mean_.shape[0]}, got {x.shape[-1]}")
 

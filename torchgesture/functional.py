@@ -26,7 +26,7 @@ _EXPORTS = {
     "gaussian_frame_kernel": ".dtak", "adaptive_sigma": ".dtak",
     "soft_dtak": ".soft_dtak", "soft_cdist_dtak": ".soft_dtak", "soft_dtak_from_kernel": ".soft_dtak",
     "prosody_features": ".speech", "prosody_from_file": ".speech",
-    "forward_backward": ".dbn", "viterbi": ".dbn", "gaussian_log_prob": ".dbn", "slerp_smooth": ".dbn",
+    "forward_backward": ".dbn", "viterbi": ".dbn", "sample_paths": ".dbn", "gaussian_log_prob": ".dbn", "slerp_smooth": ".dbn",
     "canonical_correlation": ".evaluate_synthesis", "velocity_statistics": ".evaluate_synthesis",
     "gesture_distribution": ".analysis", "association_test": ".analysis", "benjamini_hochberg": ".analysis",
 }
@@ -35,7 +35,7 @@ __getattr__, __dir__ = lazy_exports("torchgesture", _EXPORTS, globals())
 
 if TYPE_CHECKING:
     from .analysis import association_test, benjamini_hochberg, gesture_distribution
-    from .dbn import forward_backward, gaussian_log_prob, slerp_smooth, viterbi
+    from .dbn import forward_backward, gaussian_log_prob, sample_paths, slerp_smooth, viterbi
     from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
     from .evaluate_synthesis import canonical_correlation, velocity_statistics
     from .features import resample

@@ -27,11 +27,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--region", choices=("head", "hands"), default=None,
                         help="refuse a model trained for another region")
     parser.add_argument("--textgrid", default=None, help="word alignment (TextGrid) to decide the speaking frames")
-    parser.add_argument("--method", choices=("mmse", "viterbi"), default=None,
-                        help="DBN only: posterior-mean motion (mmse, the default) or the motion of the Viterbi "
-                             "state path")
-    parser.add_argument("--smoothing", type=non_negative, default=0.1,
-                        help="slerp smoothing time constant in seconds, 0 = off (default 0.1)")
+    parser.add_argument("--method", choices=("viterbi", "mmse", "sample"), default=None,
+                        help="DBN only: the most likely state path (viterbi, the default), the posterior-mean "
+                             "motion (mmse) or a posterior sample (sample)")
+    parser.add_argument("--smoothing", type=non_negative, default=None,
+                        help="slerp smoothing time constant in seconds, 0 = off (default: the model's, 0.03)")
     parser.add_argument("--reference", default=None, help="BVH whose skeleton a .bvh output uses")
 
 
@@ -44,7 +44,7 @@ def run(args) -> int:
     from ..speech import prosody_from_file
 
     model = load_generator(args.model)
-    options = {"smoothing": args.smoothing}
+    options = {} if args.smoothing is None else {"smoothing": args.smoothing}
     if args.method is not None:
         if not isinstance(model, ConstrainedDBN):
             raise TorchGestureError(f"{args.model}: --method applies to DBN models only")

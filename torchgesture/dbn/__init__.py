@@ -2,14 +2,16 @@
 from __future__ import annotations
 
 from .inference import (
+           DEFAULT_SMOOTHING,
            ForwardBackward,
            SlerpSmooth,
            forward_backward,
            gaussian_log_prob,
+           sample_paths,
            slerp_smooth,
            viterbi,
 )
 from .model import ConstrainedDBN
 
-__all__ = ["ConstrainedDBN", "ForwardBackward", "SlerpSmooth", "forward_backward", "gaussian_log_prob",
-           "slerp_smooth", "viterbi"]
+__all__ = ["DEFAULT_SMOOTHING", "ConstrainedDBN", "ForwardBackward", "SlerpSmooth", "forward_backward", "gaussian_log_prob",
+           "sample_paths", "slerp_smooth", "viterbi"]

@@ -30,8 +30,13 @@ from ..rotations import (
     quaternion_to_matrix,
 )
 
-__all__ = ["ForwardBackward", "SlerpSmooth", "forward_backward", "gaussian_log_prob", "quadratic_features", "quadratic_weights", "slerp_smooth", "viterbi"]
+__all__ = ["DEFAULT_SMOOTHING", "ForwardBackward", "SlerpSmooth", "forward_backward", "gaussian_log_prob", "quadratic_features", "quadratic_weights", "sample_paths", "slerp_smooth", "viterbi"]
 
+#: Default slerp time constant (s) of synthesized motion. The zero-phase filter passes a
+#: fraction ``1 / (1 + (2 pi f tau)^2)`` of the amplitude at ``f`` Hz; the paper's gestures
+#: oscillate at up to 3.5 Hz (nods), which 0.03 s keeps at about 70 % (0.1 s: 17 %; the
+#: smoothing removed the gestures, see docs/dbn.md).
+DEFAULT_SMOOTHING = 0.03
 _LOG_FLOOR = -700.0
 _BETA_MAX = 1e300
 
@@ -292,11 +297,56 @@ def forward_backward(log_b: torch.Tensor, constraint: torch.Tensor, lengths: tor
     return ForwardBackward(log_likelihood, gamma, xi)
 
 
+def _viterbi_kernel():
+    """The numba Viterbi kernel (compiled on first use, cached on disk)."""
+    global _VITERBI_KERNEL
+    if _VITERBI_KERNEL is not None:
+        return _VITERBI_KERNEL
+    import numba
+    import numpy as np
+
+    @numba.njit(parallel=True, cache=True)
+    def kernel(log_b, g, lengths, log_prior, log_A, paths, log_prob):  # pragma: no cover
+        B, _, S = log_b.shape
+        for k in numba.prange(B):
+            L = lengths[k]
+            delta = np.empty((L, S))
+            back = np.zeros((L, S), dtype=np.int64)
+            for j in range(S):
+                delta[0, j] = log_prior[g[k, 0], j] + log_b[k, 0, j]
+            for t in range(1, L):
+                Ag = log_A[g[k, t]]
+                for j in range(S):
+                    best, arg = delta[t - 1, 0] + Ag[0, j], 0
+                    for i in range(1, S):
+                        v = delta[t - 1, i] + Ag[i, j]
+                        if v > best:  # ties go to the lowest state, as torch's max
+                            best, arg = v, i
+                    delta[t, j] = best + log_b[k, t, j]
+                    back[t, j] = arg
+            state = 0
+            for j in range(1, S):
+                if delta[L - 1, j] > delta[L - 1, state]:
+                    state = j
+            log_prob[k] = delta[L - 1, state]
+            for t in range(L - 1, -1, -1):
+                paths[k, t] = state
+                state = back[t, state]
+
+    _VITERBI_KERNEL = kernel
+    return kernel
+
+
+_VITERBI_KERNEL = None
+
+
 def viterbi(log_b: torch.Tensor, constraint: torch.Tensor, lengths: torch.Tensor,
-            prior: torch.Tensor, transition: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            prior: torch.Tensor, transition: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """Most likely state path of each padded sequence (log-space max-product).
 
-    Args: as :func:`forward_backward`.
+    The arguments are those of :func:`forward_backward`; ``backend``: ``"numba"``, a compiled
+    kernel parallel over sequences, CPU only; ``"torch"``, a loop of batched torch ops over time;
+    ``"auto"``: numba on the CPU.
 
     Returns:
         ``(paths (B, T) long, log_probs (B,))``; the padding of ``paths`` is 0.
@@ -306,11 +356,22 @@ def viterbi(log_b: torch.Tensor, constraint: torch.Tensor, lengths: torch.Tensor
     >>> viterbi(log_b, torch.zeros(1, 3, dtype=torch.long), torch.tensor([3]), A[:, 0], A)[0]
     tensor([[0, 1, 0]])
     """
+    if backend not in ("auto", "numba", "torch"):
+        raise ValueError(f"backend must be 'auto', 'numba' or 'torch', got {backend!r}")
     B, T, S = log_b.shape
     device, dtype = log_b.device, log_b.dtype
+    if backend == "numba" and device.type != "cpu":
+        raise ValueError("the numba backend runs on the CPU only")
     valid = torch.arange(T, device=device)[None, :] < lengths[:, None]
     g = torch.where(valid, constraint, torch.zeros_like(constraint))
     log_prior, log_A = torch.log(prior.to(dtype)), torch.log(transition.to(dtype))
+    if backend == "numba" or (backend == "auto" and device.type == "cpu"):
+        paths = torch.zeros(B, T, dtype=torch.long)
+        log_prob = torch.empty(B, dtype=torch.float64)
+        _viterbi_kernel()(log_b.double().contiguous().numpy(), g.long().contiguous().numpy(),
+                          lengths.long().contiguous().numpy(), log_prior.double().contiguous().numpy(),
+                          log_A.double().contiguous().numpy(), paths.numpy(), log_prob.numpy())
+        return paths, log_prob.to(dtype)
     delta = torch.empty(B, T, S, dtype=dtype, device=device)
     back = torch.zeros(B, T, S, dtype=torch.long, device=device)
     delta[:, 0] = log_prior[g[:, 0]] + log_b[:, 0]
@@ -330,6 +391,67 @@ def viterbi(log_b: torch.Tensor, constraint: torch.Tensor, lengths: torch.Tensor
     return paths, log_prob
 
 
+def sample_paths(log_b: torch.Tensor, constraint: torch.Tensor, lengths: torch.Tensor, prior: torch.Tensor,
+                 transition: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """State paths drawn from the posterior ``P(H_1..T | observations)`` (forward filtering,
+    backward sampling).
+
+    The filtered ``alpha_t`` come from the scaled forward pass of :func:`forward_backward`; then
+    ``H_T ~ alpha_T`` and ``H_t ~ alpha_t(i) A_{g_{t+1}}(i, H_{t+1})`` backwards. Unlike the Viterbi
+    path (the single most likely one, which prefers staying in a state) a sample keeps the
+    switching rate of the transition model.
+
+    Args: as :func:`forward_backward`; ``generator`` seeds the draws (CPU).
+
+    Returns:
+        ``(B, T)`` long paths; the padding is 0.
+
+    >>> log_b = torch.zeros(1, 6, 2, dtype=torch.float64)
+    >>> A = torch.tensor([[[0.0, 1.0], [1.0, 0.0]]], dtype=torch.float64)  # must alternate
+    >>> path = sample_paths(log_b, torch.zeros(1, 6, dtype=torch.long), torch.tensor([6]),
+    ...                     torch.tensor([[1.0, 0.0]], dtype=torch.float64), A)
+    >>> path.tolist()
+    [[0, 1, 0, 1, 0, 1]]
+    """
+    B, T, S = log_b.shape
+    device = log_b.device
+    valid = torch.arange(T, device=device)[None, :] < lengths[:, None]
+    g = torch.where(valid, constraint, torch.zeros_like(constraint)).long()
+    prior, transition = prior.double().to(device), transition.double().to(device)
+    if device.type == "cpu":  # without the backward pass the kernel leaves the normalised alphas
+        alpha = _fb_numba(log_b, g, lengths, prior, transition, False)[0]
+    else:
+        alpha = _forward_torch(log_b, g, prior, transition)
+    u = torch.rand(B, T, generator=generator, dtype=torch.float64).to(device)
+
+    def draw(w: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        cdf = torch.cumsum(w, -1)
+        return (cdf < v[:, None] * cdf[:, -1:]).sum(-1).clamp(max=S - 1)
+
+    rows = torch.arange(B, device=device)
+    last = lengths.to(device) - 1
+    paths = torch.zeros(B, T, dtype=torch.long, device=device)
+    paths[rows, last] = draw(alpha[rows, last], u[rows, last])
+    for t in range(T - 2, -1, -1):
+        nxt = paths[:, t + 1]
+        w = alpha[:, t] * transition[g[:, t + 1], :, nxt]
+        paths[:, t] = torch.where(t < last, draw(w, u[:, t]), paths[:, t])
+    return paths
+
+
+def _forward_torch(log_b, g, prior, transition):
+    """Normalised filtered ``alpha`` ``(B, T, S)`` as torch ops (the padding is not masked)."""
+    B, T, S = log_b.shape
+    b = torch.exp((log_b - log_b.max(-1, keepdim=True).values).clamp_min(_LOG_FLOOR))
+    alpha = torch.empty(B, T, S, dtype=torch.float64, device=log_b.device)
+    a = prior[g[:, 0]] * b[:, 0]
+    alpha[:, 0] = a / a.sum(-1, keepdim=True)
+    for t in range(1, T):
+        a = torch.einsum("bi,bij->bj", alpha[:, t - 1], transition[g[:, t]]) * b[:, t]
+        alpha[:, t] = a / a.sum(-1, keepdim=True)
+    return alpha
+
+
 def _closest_euler(angles: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """Of the two Tait–Bryan triplets of each rotation, ``(a, b, c)`` and
     ``(a + 180, 180 - b, c + 180)``, the one nearest ``ref`` (each angle unwrapped to within 180°
@@ -341,6 +463,54 @@ def _closest_euler(angles: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     alt = near(torch.stack([angles[..., 0] + 180.0, 180.0 - angles[..., 1], angles[..., 2] + 180.0], -1))
     use_alt = ((alt - ref) ** 2).sum(-1, keepdim=True) < ((a - ref) ** 2).sum(-1, keepdim=True)
     return torch.where(use_alt, alt, a)
+
+
+def _slerp_kernel():
+    """The numba forward–backward slerp filter (the arithmetic of
+    :func:`~torchgesture.rotations.quaternion_slerp`), compiled on first use."""
+    global _SLERP_KERNEL
+    if _SLERP_KERNEL is not None:
+        return _SLERP_KERNEL
+    import numba
+    import numpy as np
+
+    @numba.njit(cache=True)
+    def step(q0, q1, t, out):  # pragma: no cover
+        dot = q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3]
+        sign = -1.0 if dot < 0 else 1.0
+        dot = min(abs(dot), 1.0)
+        theta = np.arccos(dot)
+        sin_theta = np.sin(theta)
+        if sin_theta < 1e-6:
+            w0, w1 = 1.0 - t, t
+        else:
+            w0, w1 = np.sin((1.0 - t) * theta) / sin_theta, np.sin(t * theta) / sin_theta
+        norm = 0.0
+        for i in range(4):
+            out[i] = w0 * q0[i] + w1 * sign * q1[i]
+            norm += out[i] * out[i]
+        norm = np.sqrt(norm)
+        for i in range(4):
+            out[i] /= norm
+
+    @numba.njit(cache=True)
+    def kernel(q, w, out):  # pragma: no cover
+        T, J, _ = q.shape
+        fwd = np.empty_like(q)
+        fwd[0] = q[0]
+        for t in range(1, T):
+            for j in range(J):
+                step(fwd[t - 1, j], q[t, j], w, fwd[t, j])
+        out[T - 1] = fwd[T - 1]
+        for t in range(T - 2, -1, -1):
+            for j in range(J):
+                step(out[t + 1, j], fwd[t, j], w, out[t, j])
+
+    _SLERP_KERNEL = kernel
+    return kernel
+
+
+_SLERP_KERNEL = None
 
 
 def slerp_smooth(angles: torch.Tensor, fps: float, time_constant: float = 0.1, order: str = REGION_ORDER) -> torch.Tensor:
@@ -375,13 +545,17 @@ def slerp_smooth(angles: torch.Tensor, fps: float, time_constant: float = 0.1, o
     x = angles.double().reshape(T, -1, 3)
     q = matrix_to_quaternion(euler_to_matrix(x, order))  # (T, J, 4)
     w = 1.0 - math.exp(-1.0 / (fps * time_constant))
-    fwd = [q[0]]
-    for t in range(1, T):
-        fwd.append(quaternion_slerp(fwd[-1], q[t], w))
-    out = [fwd[-1]]
-    for t in range(T - 2, -1, -1):
-        out.append(quaternion_slerp(out[-1], fwd[t], w))
-    smoothed = torch.stack(out[::-1])
+    if q.requires_grad or q.device.type != "cpu":
+        fwd = [q[0]]
+        for t in range(1, T):
+            fwd.append(quaternion_slerp(fwd[-1], q[t], w))
+        out = [fwd[-1]]
+        for t in range(T - 2, -1, -1):
+            out.append(quaternion_slerp(out[-1], fwd[t], w))
+        smoothed = torch.stack(out[::-1])
+    else:  # the same recursion compiled: a Python loop of tiny torch ops costs ~0.2 ms a frame
+        smoothed = torch.empty_like(q)
+        _slerp_kernel()(q.contiguous().numpy(), w, smoothed.numpy())
     euler = matrix_to_euler(quaternion_to_matrix(smoothed), order)
     return _closest_euler(euler, x).reshape(T, -1).to(angles.dtype)
 

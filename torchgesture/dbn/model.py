@@ -23,9 +23,11 @@ from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
 from .inference import (
+    DEFAULT_SMOOTHING,
     forward_backward,
     quadratic_features,
     quadratic_weights,
+    sample_paths,
     slerp_smooth,
     viterbi,
 )
@@ -571,19 +573,23 @@ class ConstrainedDBN:
         return total
 
     # ------------------------------------------------------------------------------ synthesis
-    def synthesize(self, speech, constraint, speaking=None, method: str = "mmse",
-                   smoothing: float | None = None, fps: float | None = None):
+    def synthesize(self, speech, constraint, speaking=None, method: str = "viterbi",
+                   smoothing: float | None = None, fps: float | None = None, seed: int | None = None):
         """Motion from speech and the constraint (motion hidden).
 
         Each run of speaking frames is an independent sequence; the posterior over states given
         the speech alone (the motion is marginalised out, which the block-diagonal emission makes
         exact) gives the motion:
 
-        * ``method="mmse"`` (default): the posterior-mean motion ``sum_s gamma_t(s) mu_s``, the
-          minimum mean-squared-error estimate — it uses every state's posterior, varies smoothly
-          and is what "propagating the evidence through the network" yields;
-        * ``method="viterbi"``: the motion mean of the most likely state path (sharper, but
-          piecewise constant until smoothed).
+        * ``method="viterbi"`` (default): the motion mean of the most likely state path —
+          piecewise constant until smoothed, but it keeps the amplitude of the states a gesture
+          passes through;
+        * ``method="mmse"``: the posterior-mean motion ``sum_s gamma_t(s) mu_s``, the minimum
+          mean-squared-error estimate; averaging the states flattens the gestures (measured in
+          ``docs/results.md``: fewer of the constrained gesture are found in it);
+        * ``method="sample"``: the motion means of a state path drawn from the posterior
+          (:func:`~torchgesture.dbn.sample_paths`, seeded by ``seed``): it keeps the switching
+          rate of the learned transitions, which the single most likely path does not.
 
         Silent frames (``speaking`` False) take the average training posture. The result is
         converted back through ``motion_norm`` (if any) and smoothed by :func:`slerp_smooth`.
@@ -592,17 +598,19 @@ class ConstrainedDBN:
             speech: ``(T, Ds)`` tensor or a list of them.
             constraint: per sequence a ``(T,)`` long tensor, an int, or a label.
             speaking: per sequence a ``(T,)`` bool tensor (``None``: all frames speak).
-            method: ``"mmse"`` or ``"viterbi"``.
-            smoothing: slerp filter time constant in seconds; ``None`` means 0.1 s when a frame
-                rate is known (``fps`` or the model's), else no smoothing; ``0`` disables.
+            method: ``"viterbi"``, ``"mmse"`` or ``"sample"``.
+            smoothing: slerp filter time constant in seconds; ``None`` means
+                :data:`~torchgesture.dbn.DEFAULT_SMOOTHING` (0.03 s) when a frame rate is known
+                (``fps`` or the model's), else no smoothing; ``0`` disables.
             fps: frame rate of the speech features (default: the model's).
+            seed: seeds ``method="sample"`` (default: the model's ``seed``).
 
         Returns:
             ``(T, Dm)`` float32 (a list of them for a list input).
         """
         self._check_fitted()
-        if method not in ("mmse", "viterbi"):
-            raise ValueError(f"method must be 'mmse' or 'viterbi', got {method!r}")
+        if method not in ("mmse", "viterbi", "sample"):
+            raise ValueError(f"method must be 'viterbi', 'mmse' or 'sample', got {method!r}")
         single, s_list, _, c_list = self._sequences(speech, None, constraint, need_motion=False)
         if speaking is None:
             sp_list = [torch.ones(x.shape[0], dtype=torch.bool) for x in s_list]
@@ -616,7 +624,7 @@ class ConstrainedDBN:
                     raise ValueError(f"speaking mask {i} must be ({x.shape[0]},), got shape {tuple(m.shape)}")
         fps = fps or self.fps
         if smoothing is None:
-            smoothing = 0.1 if fps else 0.0
+            smoothing = DEFAULT_SMOOTHING if fps else 0.0
         dm = self.motion_mean_.shape[1]
         if smoothing > 0 and (not fps or dm % 3):
             raise ValueError("slerp smoothing needs a frame rate (fps=) and Euler triplets (motion dimension % 3 == 0); "
@@ -630,6 +638,7 @@ class ConstrainedDBN:
                 seg_s.append(x[a:b])
                 seg_c.append(c[a:b])
         outputs = [self.mean_posture_.expand(x.shape[0], dm).clone() for x in s_list]
+        generator = torch.Generator().manual_seed(self.seed if seed is None else seed)
         if segs:
             params = self._device_params()
             for batch in self._batches(seg_s, None, seg_c):
@@ -637,8 +646,12 @@ class ConstrainedDBN:
                 if method == "mmse":
                     gamma = forward_backward(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"]).gamma
                     motion = gamma @ params["motion_mean_"]
-                else:
+                elif method == "viterbi":
                     paths = viterbi(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"])[0]
+                    motion = params["motion_mean_"][paths]
+                else:
+                    paths = sample_paths(log_b, batch.constraint, batch.lengths, params["prior_"],
+                                         params["transition_"], generator)
                     motion = params["motion_mean_"][paths]
                 motion = motion.cpu()
                 for b, j in enumerate(batch.order):
@@ -667,8 +680,7 @@ class ConstrainedDBN:
         payload = {
             "format": _FORMAT, "version": _VERSION, "config": self._config(),
             "params": {name: getattr(self, name).clone() for name in _PARAMS},
-            "motion_norm": None if self.motion_norm is None else
-            {"mean": self.motion_norm.mean_.clone(), "std": self.motion_norm.std_.clone()},
+            "motion_norm": None if self.motion_norm is None else self.motion_norm.to_dict(),
             "fit": {"history": list(self.history_), "n_iter": getattr(self, "n_iter_", 0),
                     "converged": getattr(self, "converged_", False)},
         }
@@ -684,10 +696,10 @@ class ConstrainedDBN:
         path = Path(path)
         payload = load_checkpoint(path, _FORMAT, _VERSION)
         config = payload["config"]
-        norm = None
-        if payload["motion_norm"] is not None:
-            norm = ZNorm()
-            norm.mean_, norm.std_ = payload["motion_norm"]["mean"], payload["motion_norm"]["std"]
+        try:
+            norm = None if payload["motion_norm"] is None else ZNorm.from_dict(payload["motion_norm"])
+        except ValueError as err:
+            raise FormatError(path, f"motion_norm: {err}") from None
         model = cls(**config, motion_norm=norm)
         missing = [n for n in _PARAMS if n not in payload["params"]]
         if missing:

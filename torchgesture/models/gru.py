@@ -482,14 +482,14 @@ class GRUGenerator:
                 of speaking frames is run from a zero hidden state, silent frames take the mean
                 training posture.
             smoothing: slerp time constant in seconds (as :meth:`ConstrainedDBN.synthesize
-                <torchgesture.dbn.ConstrainedDBN.synthesize>`): ``None`` = 0.1 s when a frame
-                rate is known, ``0`` = off.
+                <torchgesture.dbn.ConstrainedDBN.synthesize>`): ``None`` =
+                :data:`~torchgesture.dbn.DEFAULT_SMOOTHING` when a frame rate is known, ``0`` = off.
             fps: frame rate of the speech features (default: the model's).
 
         Returns:
             ``(T, D)`` float32 degrees (a list for a list input).
         """
-        from ..dbn import slerp_smooth
+        from ..dbn import DEFAULT_SMOOTHING, slerp_smooth
         from ..generators import speaking_runs
 
         self._check_fitted()
@@ -508,17 +508,26 @@ class GRUGenerator:
                 if m.shape != (T,):
                     raise ValueError(f"speaking mask {i} must be ({T},), got shape {tuple(m.shape)}")
         fps = fps or self.fps
-        smoothing = (0.1 if fps else 0.0) if smoothing is None else smoothing
+        smoothing = (DEFAULT_SMOOTHING if fps else 0.0) if smoothing is None else smoothing
         dm = self.motion_norm_.mean_.shape[0]
         if smoothing > 0 and (not fps or dm % 3):
             raise ValueError("slerp smoothing needs a frame rate (fps=) and Euler triplets (motion dimension % 3 == 0); "
                              "pass smoothing=0 to disable it")
+        zs = [torch.zeros(s.shape[0], dm) for s in s_list]  # z = 0 is the mean training posture
+        runs = [(i, a, b) for i, m in enumerate(sp_list) for a, b in speaking_runs(m)]
+        # every run from a zero state, as one right-padded batch: the GRU is causal, so the
+        # padding after a run cannot change its outputs
+        with torch_threads(self.num_threads), torch.no_grad():
+            for k in range(0, len(runs), 256):
+                part = runs[k:k + 256]
+                pad = nn.utils.rnn.pad_sequence
+                speech_b = pad([self.speech_norm_.transform(s_list[i][a:b].float()) for i, a, b in part], batch_first=True)
+                cons_b = pad([c_list[i][a:b] for i, a, b in part], batch_first=True)
+                pred = self.module_(speech_b, cons_b)
+                for row, (i, a, b) in enumerate(part):
+                    zs[i][a:b] = pred[row, : b - a]
         result = []
-        for s, c, m in zip(s_list, c_list, sp_list):
-            z = torch.zeros(s.shape[0], dm)  # z = 0 is the mean training posture
-            with torch_threads(self.num_threads):
-                for a, b in speaking_runs(m):
-                    z[a:b] = self.predict_z(s[a:b], c[a:b])
+        for z in zs:
             out = self.motion_norm_.inverse_transform(z)
             if smoothing > 0:
                 out = slerp_smooth(out.double(), fps, smoothing)
@@ -542,8 +551,8 @@ class GRUGenerator:
             "format": _FORMAT, "version": _VERSION, "config": self._config(),
             "dims": {"speech": int(self.speech_norm_.mean_.shape[0]), "motion": int(self.motion_norm_.mean_.shape[0])},
             "state_dict": {k: v.clone() for k, v in self.module_.state_dict().items()},
-            "speech_norm": {"mean": self.speech_norm_.mean_.clone(), "std": self.speech_norm_.std_.clone()},
-            "motion_norm": {"mean": self.motion_norm_.mean_.clone(), "std": self.motion_norm_.std_.clone()},
+            "speech_norm": self.speech_norm_.to_dict(),
+            "motion_norm": self.motion_norm_.to_dict(),
             "fit": {"history": list(self.history_), "n_epochs": int(getattr(self, "n_epochs_", 0))},
         }
         save_checkpoint(path, payload)
@@ -567,8 +576,9 @@ class GRUGenerator:
             raise FormatError(path, f"weights do not match the stored configuration: {err}") from err
         model.module_ = module.eval()
         for name in ("speech_norm", "motion_norm"):
-            norm = ZNorm()
-            norm.mean_, norm.std_ = payload[name]["mean"], payload[name]["std"]
-            setattr(model, f"{name}_", norm)
+            try:
+                setattr(model, f"{name}_", ZNorm.from_dict(payload[name]))
+            except ValueError as err:
+                raise FormatError(path, f"{name}: {err}") from None
         model.history_, model.n_epochs_ = list(payload["fit"]["history"]), int(payload["fit"]["n_epochs"])
         return model

@@ -1,0 +1,75 @@
+"""The end-to-end peers of benchmarks/retrieval_peers.py (STUMPY MASS, dtaidistance subsequence DTW)
+find a planted pattern, and their suppression keeps matches an exclusion zone apart."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PLANTED = (100, 310, 520)
+LENGTH = 40
+
+pytest.importorskip("stumpy")
+pytest.importorskip("dtaidistance")
+
+
+@pytest.fixture(scope="module")
+def rp():
+    spec = importlib.util.spec_from_file_location("retrieval_peers", ROOT / "benchmarks" / "retrieval_peers.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+def _pattern(n: int) -> np.ndarray:
+    t = np.linspace(0, 1, n)[:, None]
+    return np.concatenate([np.sin(2 * np.pi * 2 * t), np.cos(2 * np.pi * 3 * t), 4 * t * (1 - t)], 1) * 3
+
+
+@pytest.fixture(scope="module")
+def data():
+    rng = np.random.default_rng(0)
+    stream = 0.3 * rng.standard_normal((640, 3))
+    for a in PLANTED:
+        stream[a:a + LENGTH] += _pattern(LENGTH)
+    examples = [_pattern(n) + 0.1 * rng.standard_normal((n, 3)) for n in (36, 40, 44)]
+    return stream, examples
+
+
+def _top(spans, k):
+    return sorted(spans, key=lambda s: -s.score)[:k]
+
+
+def test_suppress_keeps_the_best_outside_each_exclusion_zone(rp):
+    pos = np.arange(10)
+    dist = np.array([5.0, 1.0, 4.0, 3.0, 0.5, 2.0, np.nan, 9.0, 0.2, 6.0])
+    keep = rp._suppress(pos, dist, 3)
+    assert keep.tolist() == [1, 4, 8]  # 8 first, then 4 (|4−8| ≥ 3), then 1; NaN never kept
+    assert np.all(np.diff(keep) >= 3)
+
+
+def test_mass_finds_the_planted_pattern(rp, data):
+    stream, examples = data
+    spans = rp.mass_candidates("s", "g", stream, 10.0, examples)
+    top = _top(spans, 3)
+    assert sorted(round(s.start * 10) for s in top) == pytest.approx(PLANTED, abs=3)
+    assert all(s.end - s.start == pytest.approx(LENGTH / 10) for s in spans)  # median example length
+    starts = np.sort([round(s.start * 10) for s in spans])
+    assert np.all(np.diff(starts) >= int(rp.EXCLUSION * LENGTH))
+    assert top[-1].score > max(s.score for s in spans if s not in top) + 0.1
+
+
+def test_sdtw_finds_the_planted_pattern_with_its_span(rp, data):
+    stream, examples = data
+    spans = rp.sdtw_candidates("s", "g", stream, 10.0, examples)
+    top = sorted(_top(spans, 3), key=lambda s: s.start)
+    for s, a in zip(top, PLANTED):
+        assert s.start * 10 == pytest.approx(a, abs=4)
+        assert s.end * 10 == pytest.approx(a + LENGTH, abs=4)
+    assert top[-1].score > max(s.score for s in spans if s not in top)
