@@ -83,7 +83,9 @@ ABLATION = ("tg", "MASS-seg", "DTW-seg")
 EXCLUSION = 0.5
 #: retriever variants tried to widen the margin (issue step 3), tg's other options at their defaults
 TG_VARIANTS = {"σ×2": {"sigma_factor": 2.0}, "σ×4": {"sigma_factor": 4.0}, "σ×8": {"sigma_factor": 8.0},
-               "+velocity": {"velocity": True}}
+               "+velocity": {"velocity": True},
+               # the kernel widths the issue names: the paper's 0.1 and Zhou's adaptive rule
+               "σ=0.1": {"sigma": 0.1}, "σ=zhou": {"sigma": "zhou"}}
 
 
 def _velocity(x: torch.Tensor, fps: float) -> torch.Tensor:
@@ -560,7 +562,7 @@ def _reading(results: dict) -> str:
     tune = {m: float(np.mean([r["tune"][m].f for r in results["bandai"][1]])) for m in mean}
     smean = {m: _mean(sy, m) for m in mean}
     stune = {m: float(np.mean([r["tune"][m].f for r in sy])) for m in mean}
-    best = max((m for m in TG_VARIANTS if m.startswith("σ")), key=lambda m: tune[m] + stune[m])
+    best = max((m for m in TG_VARIANTS if m.startswith("σ×")), key=lambda m: tune[m] + stune[m])
     return f"""\
 - **Waves** are found by every method but MASS (tg / sDTW / MASS: wave_both {f('wave_both', 'tg')} /
   {f('wave_both', 'sDTW')} / {f('wave_both', 'MASS')}, wave_left {f('wave_left', 'tg')} / {f('wave_left', 'sDTW')} /
@@ -575,6 +577,9 @@ def _reading(results: dict) -> str:
   prefilter and suppression, DTW scores {mean['DTW-seg']:.3f} mean F on Bandai-Namco (end to end
   {mean['sDTW']:.3f}; tg {mean['tg']:.3f}); guide {f('guide', 'DTW-seg')} vs tg {f('guide', 'tg')}, wave_right {f('wave_right', 'DTW-seg')} vs
   {f('wave_right', 'tg')}. MASS gains from torchgesture's segments on Bandai-Namco ({mean['MASS']:.3f} → {mean['MASS-seg']:.3f}).
+- **σ rules the issue names** (mean search F, Bandai-Namco / synthetic; tune CV F in the table): the
+  default median rule {mean['tg']:.3f} / {smean['tg']:.3f}, the paper's σ = 0.1 {mean['σ=0.1']:.3f} / {smean['σ=0.1']:.3f},
+  Zhou's rule {mean['σ=zhou']:.3f} / {smean['σ=zhou']:.3f}.
 - **Variants** (chosen on the tune CV F of both corpora, then read on search): a wider kernel helps a
   little on both corpora — the best, {best}: tune CV F {tune['tg']:.3f} → {tune[best]:.3f} (Bandai-Namco), {stune['tg']:.3f} →
   {stune[best]:.3f} (synthetic); search F {mean['tg']:.3f} → {mean[best]:.3f} and {smean['tg']:.3f} → {smean[best]:.3f}. With
@@ -665,7 +670,8 @@ differs (tg is the same run as above).
 
 Search F at the CV threshold, tune CV F in brackets (the variant would be chosen on the tune
 columns and the synthetic corpus, then confirmed on search): `σ×2`, `σ×4`, `σ×8` = the median-rule kernel
-width times 2 / 4 / 8 (`GestureRetriever.default(sigma_factor=...)`); `+velocity` = the frame
+width times 2 / 4 / 8 (`GestureRetriever.default(sigma_factor=...)`); `σ=0.1` = the paper's width on
+z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` / `sigma="zhou"`); `+velocity` = the frame
 velocities (central differences of the unwrapped angles) appended to the angles as features,
 z-normalised with them (a subclass in this script, not a toolkit option). No default was changed:
 see the verdict.
