@@ -17,12 +17,13 @@ Example::
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from typing import Iterator
 
 import numpy as np
 import torch
+
+from torchgesture._runtime import torch_threads
 
 from . import compat
 from .mesh import Character, default_character
@@ -113,22 +114,6 @@ class Lighting:
         return (base * diffuse[..., None] + highlight[..., None]).clamp(0, 1) ** (1 / 2.2)
 
 
-@contextlib.contextmanager
-def _single_thread():
-    """Run torch on one thread: the GL rasterizer (llvmpipe) and the encoder already use every
-    core, and torch's intra-op threads contending with them made skinning and lighting ~10× slower
-    on a busy 2-core machine (0.8 ms instead of 7 ms a frame)."""
-    previous = torch.get_num_threads()
-    if previous == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 class Renderer:
     """Renders posed frames of a character offscreen; a context manager that frees its GL context.
 
@@ -213,7 +198,7 @@ class Renderer:
 
     def vertex_data(self, rotations: torch.Tensor) -> np.ndarray:
         """``(F, V, 7)`` float32 posed positions and lit RGBA colours for ``(F, J, 3, 3)`` rotations."""
-        with torch.no_grad(), _single_thread():
+        with torch.no_grad(), torch_threads(1):
             positions = self.skin(rotations.float())
             colors = self.lighting(self.skin.normals(rotations.float()), self._albedo, self.camera)
             alpha = torch.ones(colors.shape[:-1] + (1,))

@@ -145,12 +145,14 @@ def test_multiscale_chunked_plan_matches_single_chunk(gen, backend, monkeypatch)
     torch.testing.assert_close(whole, chunked, rtol=0, atol=1e-6)
 
 
-def test_torch_serial_restores_the_thread_setting():
+def test_torch_threads_restores_the_thread_setting():
+    from torchgesture._runtime import torch_threads
+
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
         with pytest.raises(RuntimeError):
-            with dtak_mod._torch_serial():
+            with torch_threads(1):
                 assert torch.get_num_threads() == 1
                 raise RuntimeError
         assert torch.get_num_threads() == 2

@@ -36,16 +36,16 @@ __all__ = ["__version__", *_EXPORTS]
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
 
 if TYPE_CHECKING:  # static tools (type checkers, IDEs) see the real imports
-    from .dbn import ConstrainedDBN, SlerpSmooth
-    from .dtak import DTAK, MultiScaleDTAK
-    from .errors import FormatError, TorchGestureError
-    from .features import ZNorm, resample
-    from .generators import MotionGenerator, load_generator
-    from .io import Corpus, Session, Span, read_motion
-    from .io.bvh import ForwardKinematics
-    from .prefilter import OneClassPrefilter, Prefilter
-    from .reduce import Reduction, TemporalReducer
-    from .retrieval import GestureRetriever
-    from .segment import MultiScaleSegmenter, Segmentation
-    from .soft_dtak import SoftDTAK
-    from .speech import Prosody, ProsodyFeatures
+    from .dbn import ConstrainedDBN, SlerpSmooth  # noqa: F401
+    from .dtak import DTAK, MultiScaleDTAK  # noqa: F401
+    from .errors import FormatError, TorchGestureError  # noqa: F401
+    from .features import ZNorm, resample  # noqa: F401
+    from .generators import MotionGenerator, load_generator  # noqa: F401
+    from .io import Corpus, Session, Span, read_motion  # noqa: F401
+    from .io.bvh import ForwardKinematics  # noqa: F401
+    from .prefilter import OneClassPrefilter, Prefilter  # noqa: F401
+    from .reduce import Reduction, TemporalReducer  # noqa: F401
+    from .retrieval import GestureRetriever  # noqa: F401
+    from .segment import MultiScaleSegmenter, Segmentation  # noqa: F401
+    from .soft_dtak import SoftDTAK  # noqa: F401
+    from .speech import Prosody, ProsodyFeatures  # noqa: F401

@@ -6,7 +6,8 @@ numba behind the DTAK and DBN kernels); each is imported on first use only.
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 
 def lazy_exports(package: str, exports: dict[str, str], namespace: dict[str, Any]

@@ -21,7 +21,6 @@ gradient, torch otherwise (CUDA, autograd). See docs/dtak.md for the design and 
 """
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Literal
 
@@ -161,27 +160,6 @@ def _gamma(sigma):
 #: DP cells per thread below which the numba backend uses fewer threads: waking a worker costs
 #: microseconds on an idle machine but milliseconds on a busy one, more than a small call's work.
 _CELLS_PER_THREAD = 1 << 20
-
-
-@contextlib.contextmanager
-def _torch_serial():
-    """Run torch ops on one intra-op thread, then restore the user's setting.
-
-    For stretches of small ops (the (T,)-sized steps of the LBG-VQ reduction, the (S, L)-sized
-    ones of the prefilter, the median and the suppression): each would wake torch's other
-    threads for microseconds of work, which costs milliseconds once the machine is busy (the
-    whole search ran 3-9x slower on two threads than on one on the shared 2-core VM). The
-    compiled DTAK kernels run outside it, on :func:`_numba_threads`.
-    """
-    threads = torch.get_num_threads()
-    if threads == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _numba_threads(cells: int) -> int:

@@ -26,7 +26,8 @@ _EXPORTS = {
     "gaussian_frame_kernel": ".dtak", "adaptive_sigma": ".dtak",
     "soft_dtak": ".soft_dtak", "soft_cdist_dtak": ".soft_dtak", "soft_dtak_from_kernel": ".soft_dtak",
     "prosody_features": ".speech", "prosody_from_file": ".speech",
-    "forward_backward": ".dbn", "viterbi": ".dbn", "sample_paths": ".dbn", "gaussian_log_prob": ".dbn", "slerp_smooth": ".dbn",
+    "forward_backward": ".dbn", "viterbi": ".dbn", "sample_paths": ".dbn", "gaussian_log_prob": ".dbn",
+    "slerp_smooth": ".dbn",
     "canonical_correlation": ".evaluate_synthesis", "velocity_statistics": ".evaluate_synthesis",
     "gesture_distribution": ".analysis", "association_test": ".analysis", "benjamini_hochberg": ".analysis",
 }
@@ -34,16 +35,34 @@ __all__ = list(_EXPORTS)
 __getattr__, __dir__ = lazy_exports("torchgesture", _EXPORTS, globals())
 
 if TYPE_CHECKING:
-    from .analysis import association_test, benjamini_hochberg, gesture_distribution
-    from .dbn import forward_backward, gaussian_log_prob, sample_paths, slerp_smooth, viterbi
-    from .dtak import adaptive_sigma, cdist_dtak, dtak, gaussian_frame_kernel, multiscale_dtak
-    from .evaluate_synthesis import canonical_correlation, velocity_statistics
-    from .features import resample
-    from .io.bvh import forward_kinematics
-    from .io.skeletons import region_features
-    from .io.smplx import smplx_region_features
-    from .prefilter import prefilter_mask, segment_std
-    from .reduce import collapse_runs, lbg_vq, original_span, reduce_span, temporal_reduction
-    from .segment import multiscale_segments
-    from .soft_dtak import soft_cdist_dtak, soft_dtak, soft_dtak_from_kernel
-    from .speech import prosody_features, prosody_from_file
+    from .analysis import association_test, benjamini_hochberg, gesture_distribution  # noqa: F401
+    from .dbn import (  # noqa: F401
+        forward_backward,
+        gaussian_log_prob,
+        sample_paths,
+        slerp_smooth,
+        viterbi,
+    )
+    from .dtak import (  # noqa: F401
+        adaptive_sigma,
+        cdist_dtak,
+        dtak,
+        gaussian_frame_kernel,
+        multiscale_dtak,
+    )
+    from .evaluate_synthesis import canonical_correlation, velocity_statistics  # noqa: F401
+    from .features import resample  # noqa: F401
+    from .io.bvh import forward_kinematics  # noqa: F401
+    from .io.skeletons import region_features  # noqa: F401
+    from .io.smplx import smplx_region_features  # noqa: F401
+    from .prefilter import prefilter_mask, segment_std  # noqa: F401
+    from .reduce import (  # noqa: F401
+        collapse_runs,
+        lbg_vq,
+        original_span,
+        reduce_span,
+        temporal_reduction,
+    )
+    from .segment import multiscale_segments  # noqa: F401
+    from .soft_dtak import soft_cdist_dtak, soft_dtak, soft_dtak_from_kernel  # noqa: F401
+    from .speech import prosody_features, prosody_from_file  # noqa: F401

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ._runtime import torch_threads
+
 __all__ = [
     "Reduction", "lbg_vq", "collapse_runs", "temporal_reduction", "reduce_span", "original_span",
     "TemporalReducer",
@@ -211,9 +213,7 @@ def lbg_vq(x: torch.Tensor, n_codes: int = 32, n_iter: int = 100, tol: float = 1
         raise ValueError(f"need n_iter >= 1, tol >= 0 and eps > 0, got {n_iter}, {tol}, {eps}")
     _check_frames(x, "lbg_vq")
     if _use_numba(backend, x):
-        from .dtak import _torch_serial
-
-        with _torch_serial():  # what is left in torch is a series of small ops: one thread is faster
+        with torch_threads(1):  # what is left in torch is a series of small ops: one thread is faster
             return _lbg(x, n_codes, n_iter, tol, eps, _lloyd_numba)
     return _lbg(x, n_codes, n_iter, tol, eps, _lloyd)
 

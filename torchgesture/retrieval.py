@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ._runtime import torch_threads
 from .errors import FormatError
 from .evaluate import PRF, pr_curve, precision_recall_f
 from .features import ZNorm
@@ -199,9 +200,7 @@ def candidate_spans(scores: SessionScores, contrast: bool = True, score: torch.T
         if score.shape != scores.score.shape:
             raise ValueError(f"score must be {tuple(scores.score.shape)}, got {tuple(score.shape)}")
         scores = dataclasses.replace(scores, score=score.to(torch.float64))
-    from .dtak import _torch_serial
-
-    with _torch_serial():  # small tensor ops and a Python loop: one thread is faster
+    with torch_threads(1):  # small tensor ops and a Python loop: one thread is faster
         ok = scores.eligible(contrast)
         seg = scores.segmentation
         value = scores.score
@@ -679,10 +678,9 @@ class GestureRetriever(nn.Module):
     # ------------------------------------------------------------------ scoring
 
     def _passed(self, stream: torch.Tensor, seg: Segmentation) -> torch.Tensor:
-        from .dtak import _torch_serial
         from .prefilter import segment_std
 
-        with _torch_serial():  # (S, L)-sized ops: one thread is faster
+        with torch_threads(1):  # (S, L)-sized ops: one thread is faster
             if self._prefilter_module is not None:
                 ok = self._prefilter_module(stream, seg.starts, seg.lengths)
             else:
@@ -696,10 +694,8 @@ class GestureRetriever(nn.Module):
             return ok & seg.mask
 
     def _median_dtak(self, stream, starts, lengths, frames, frame_lengths) -> torch.Tensor:
-        from .dtak import _torch_serial
-
         tau = self.aligner_(stream, starts, lengths, frames, frame_lengths)  # on the user's threads
-        with _torch_serial():
+        with torch_threads(1):
             return _median(tau.double(), -1)
 
     def score_session(self, name: str, contrast: bool | None = None) -> SessionScores:
@@ -710,14 +706,12 @@ class GestureRetriever(nn.Module):
         The contrast gestures are scored too when ``contrast`` (default: the ``contrast``
         setting) is on, and added to the cached scores when a later call asks for them.
         """
-        from .dtak import _torch_serial
-
         self._check_fitted()
         contrast = self.contrast if contrast is None else contrast
         result = self._scores.get(name)
         if result is None:
             red = self.reduction(name)
-            with _torch_serial():
+            with torch_threads(1):
                 seg = self.segmenter(len(red), self.example_lengths_)
             passed = self._passed(red.frames.double(), seg)
             score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
@@ -732,9 +726,7 @@ class GestureRetriever(nn.Module):
     def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor, frames: torch.Tensor,
                     lengths: torch.Tensor) -> torch.Tensor:
         """``(S, L)`` median DTAK against ``frames`` where ``passed``, NaN elsewhere."""
-        from .dtak import _torch_serial
-
-        with _torch_serial():  # small ops here; the DTAK kernels in _median_dtak use the user's threads
+        with torch_threads(1):  # small ops here; the DTAK kernels in _median_dtak use the user's threads
             score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
             rows = passed.any(1).nonzero().flatten()
             if not len(rows):
@@ -744,7 +736,7 @@ class GestureRetriever(nn.Module):
             # it, so padding the end changes nothing for the segments that fit (the rest is masked)
             stream = torch.cat([stream, stream[-1:].expand(int(seg.lengths[-1]), -1)])
         med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths)
-        with _torch_serial():
+        with torch_threads(1):
             score[rows] = torch.where(passed[rows], med, torch.nan)
         return score
 

@@ -40,7 +40,7 @@ from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..retrieval import loo_scores
 from ..soft_dtak import soft_cdist_dtak
-from ._runtime import torch_threads
+from .._runtime import torch_threads
 
 __all__ = [
     "DEFAULT_SIGMA",

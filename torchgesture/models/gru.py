@@ -38,7 +38,7 @@ from torch import nn
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
-from ._runtime import torch_threads
+from .._runtime import torch_threads
 
 __all__ = ["GRUGestureModel", "GestureDataModule", "GRUGenerator", "masked_losses"]
 
