@@ -12,19 +12,22 @@ from __future__ import annotations
 import datetime
 import math
 import os
-import socket
-import time
 from pathlib import Path
 
 import pytest
 import torch
 import torch.distributed as dist
+from _ranks import run_ranks
 
 from torchgesture.dbn import ConstrainedDBN
-from torchgesture.distributed import all_reduce_summaries, fit_distributed, fit_with_fabric, shard_bounds
+from torchgesture.distributed import (
+    all_reduce_summaries,
+    fit_distributed,
+    fit_with_fabric,
+    shard_bounds,
+)
 
 PARAMS = ("prior_", "transition_", "speech_mean_", "speech_cov_", "motion_mean_", "motion_cov_", "mean_posture_")
-DEADLINE_S = 240
 
 
 def toy_data(n: int = 8):
@@ -81,21 +84,8 @@ def _rank(rank: int, world: int, port: int, out: str) -> None:
 
 
 def run_two_ranks(out: Path) -> list[dict]:
-    """Start the 2 ranks, wait at most DEADLINE_S, and return what each saved."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    ranks = torch.multiprocessing.start_processes(_rank, args=(2, port, str(out)), nprocs=2, join=False,
-                                                  start_method="spawn")
-    deadline = time.monotonic() + DEADLINE_S
-    try:
-        while not ranks.join(timeout=1.0):  # raises with the traceback of a rank that failed
-            if time.monotonic() > deadline:
-                pytest.fail(f"distributed EM did not finish in {DEADLINE_S} s")
-    finally:
-        for p in ranks.processes:
-            if p.is_alive():
-                p.kill()
+    """Start the 2 ranks and return what each saved."""
+    run_ranks(_rank, out, "distributed EM")
     return [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(2)]
 
 

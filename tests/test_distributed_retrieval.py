@@ -20,23 +20,25 @@ import io
 import os
 import pickle
 import shutil
-import socket
-import time
 from pathlib import Path
 
 import pytest
-import torch
 import torch.distributed as dist
+from _ranks import run_ranks
 
 from torchgesture.cli.__main__ import main
 from torchgesture.distributed_retrieval import (
-    BalancedSessionSampler, RetrievalModule, balanced_shards, gather_candidates, retrieve_sharded, session_frames,
+    BalancedSessionSampler,
+    RetrievalModule,
+    balanced_shards,
+    gather_candidates,
+    retrieve_sharded,
+    session_frames,
 )
 from torchgesture.errors import FormatError
 from torchgesture.io.annotations import read_csv
 from torchgesture.retrieval import GestureRetriever
 
-DEADLINE_S = 240
 TUNE = ["synth_003", "synth_004"]  # 2 annotated sessions: CV by thirds of time
 SEARCH = ["synth_004", "synth_001", "synth_003"]  # an explicit subset, not in name order
 FIXED = 0.5
@@ -113,20 +115,7 @@ def _rank(rank: int, world: int, port: int, root: str) -> None:
 
 
 def run_two_ranks(root: Path) -> list[dict]:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    ranks = torch.multiprocessing.start_processes(_rank, args=(2, port, str(root)), nprocs=2, join=False,
-                                                  start_method="spawn")
-    deadline = time.monotonic() + DEADLINE_S
-    try:
-        while not ranks.join(timeout=1.0):  # raises with the traceback of a rank that failed
-            if time.monotonic() > deadline:
-                pytest.fail(f"sharded retrieval did not finish in {DEADLINE_S} s")
-    finally:
-        for p in ranks.processes:
-            if p.is_alive():
-                p.kill()
+    run_ranks(_rank, root, "sharded retrieval")
     out = []
     for r in range(2):
         with open(root / f"rank{r}.pkl", "rb") as f:
