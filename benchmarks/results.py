@@ -217,13 +217,18 @@ def section_few_examples(quick: bool, work: Path, data: Path) -> str:
         if labels:
             studies.append(few_example_study(synth, synth / "examples.csv", labels, region, draws=draws, tune=tune,
                                              search=splits["search"], seed=0))
-    study = FewExampleStudy.concat(studies)
-    seconds["synthetic"] = study.seconds
-    study.to_csv(figure_path("few_examples_synthetic.csv"))
-    plot_few_examples(study, figure_path("few_examples_synthetic.png"),
-                      title=f"synthetic corpus (10 min, seed 1): mean and range over up to {draws} draws")
-    parts.append("### Synthetic corpus\n\n" + _study_text("synthetic", study, "few_examples_synthetic.png",
-                                                          "few_examples_synthetic.csv"))
+
+    def report(study, key: str, corpus: str, heading: str, title: str) -> None:
+        """The study's CSV, plot and text under ``heading``."""
+        seconds[corpus] = study.seconds
+        study.to_csv(figure_path(f"few_examples_{key}.csv"))
+        plot_few_examples(study, figure_path(f"few_examples_{key}.png"),
+                          title=f"{title}: mean and range over up to {draws} draws")
+        parts.append(f"### {heading}\n\n" + _study_text(corpus, study, f"few_examples_{key}.png",
+                                                          f"few_examples_{key}.csv"))
+
+    report(FewExampleStudy.concat(studies), "synthetic", "synthetic", "Synthetic corpus",
+           "synthetic corpus (10 min, seed 1)")
 
     root = data / "bandai-namco"
     if root.is_dir():
@@ -233,12 +238,7 @@ def section_few_examples(quick: bool, work: Path, data: Path) -> str:
         labels = ["wave_right"] if quick else list(BANDAI_TARGETS)
         study = few_example_study(bandai, bandai / "examples.csv", labels, "hands", draws=draws,
                                   tune=bandai / "tune.csv", search=search, seed=0)
-        seconds["Bandai-Namco"] = study.seconds
-        study.to_csv(figure_path("few_examples_bandai.csv"))
-        plot_few_examples(study, figure_path("few_examples_bandai.png"),
-                          title=f"Bandai-Namco streams: mean and range over up to {draws} draws")
-        parts.append("### Bandai-Namco streams\n\n" + _study_text("Bandai-Namco", study, "few_examples_bandai.png",
-                                                                  "few_examples_bandai.csv"))
+        report(study, "bandai", "Bandai-Namco", "Bandai-Namco streams", "Bandai-Namco streams")
     else:
         print(f"few-examples: no Bandai-Namco data at {root}; that part is skipped", flush=True)
         parts.append(f"### Bandai-Namco streams\n\nNot run: no Bandai-Namco data at `{root}` (`--data`).")
