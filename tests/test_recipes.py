@@ -3,7 +3,7 @@
 The end-to-end tests run the real scripts in subprocesses, with the experiment directories under
 ``tmp_path`` (``--exp``) and the corpora in one directory shared by the synthetic recipes
 (``--data``; under pytest-xdist, shared by the workers). Per region, the recipes run stages 0-5
-first and then 6-9, so the later ones find their siblings' detections and DBN. See docs/recipes.md.
+first and then 6-11, so the later ones find their siblings' detections, DBN and GRU. See docs/recipes.md.
 """
 from __future__ import annotations
 
@@ -88,18 +88,19 @@ def test_config_doctests():
 def test_config_layers_overrides_and_stage_hashes(tmp_path):
     defaults = tmp_path / "default.yaml"
     defaults.write_text("corpus_minutes: 10\nretrieval_sigma: 0.1\ndbn: {states: 16}\nrender_size: 640x480\n"
-                        "dbn_gestures: [shake, nod]\nretrieval_contrast: true\n")
+                        "dbn_gestures: [shake, nod]\nretrieval_contrast: true\ngru_epochs: 30\nencoder_steps: 60\n")
     tiny = tmp_path / "tiny.yaml"
     tiny.write_text("corpus_minutes: 3\n")
     cfg = config.resolve(defaults, tiny, ["dbn-states=4", "retrieval_contrast=false"], ["gesture=shake"])
     assert cfg == {"gesture": "shake", "corpus_minutes": 3, "retrieval_sigma": 0.1, "dbn_states": 4,
-                   "render_size": "640x480", "dbn_gestures": ["shake", "nod"], "retrieval_contrast": False}
+                   "render_size": "640x480", "dbn_gestures": ["shake", "nod"], "retrieval_contrast": False,
+                   "gru_epochs": 30, "encoder_steps": 60}
     assert config.shell_value(cfg["dbn_gestures"]) == "'shake nod'"
     assert config.shell_value(cfg["retrieval_contrast"]) == "false"
     # a key changes the digests of its stage and the later ones only
     base = config.stage_hashes(cfg)
     for key, value, stage in (("render_size", "96x72", 8), ("dbn_states", 8, 6), ("corpus_minutes", 5, 0),
-                              ("retrieval_sigma", 0.2, 3)):
+                              ("retrieval_sigma", 0.2, 3), ("gru_epochs", 2, 10), ("encoder_steps", 5, 11)):
         changed = config.stage_hashes({**cfg, key: value})
         assert changed[:stage] == base[:stage] and all(a != b for a, b in zip(changed[stage:], base[stage:])), key
     with pytest.raises(SystemExit, match="unknown option --dbn-stats"):
@@ -123,7 +124,7 @@ def test_every_recipe_config_resolves():
 
 def test_run_sh_options(tmp_path):
     out = run_recipe("shake", "--help").stdout
-    assert "--stop-stage" in out and "6 train_dbn" in out
+    assert "--stop-stage" in out and "6 train_dbn" in out and "11 learned_retrieval" in out
     bad = run_recipe("shake", "--stage", "x", check=False)
     assert bad.returncode != 0 and "expects a stage number" in bad.stderr
     bad = run_recipe("shake", "--exp", str(tmp_path / "e"), "--no-such-key", "1", check=False)
@@ -188,6 +189,45 @@ def _check_synthesis(exp: Path, gesture: str, region: str, render: bool) -> None
     assert (exp / "analysis" / "report.html").stat().st_size > 0
 
 
+def _check_learned_retrieval(exp: Path, gestures: list[str], region: str) -> None:
+    from torchgesture.models.encoder import FrameEncoder
+
+    report = (exp / "report.md").read_text()
+    for g in gestures:
+        result = json.loads((exp / "learned_retrieval" / f"{g}.json").read_text())
+        assert result["gesture"] == g and result["region"] == region
+        for kind in ("plain", "encoded"):
+            assert all(0.0 <= result[kind][m] <= 1.0 for m in ("precision", "recall", "f")), result[kind]
+            assert not math.isnan(result[kind]["threshold"])
+        # the plain retriever is stages 3-4's: the same search-split detections as stage 5 reports
+        row = re.search(rf"^\| search \| \d+ \| {g} \| (\d+) \| (\d+) \|", report, re.M)
+        plain = result["plain"]
+        assert (plain["n_detections"], plain["n_truth"]) == (int(row.group(1)), int(row.group(2))), (plain, row)
+        assert result["encoded"]["n_truth"] == plain["n_truth"]
+        assert math.isfinite(result["loss_first"]) and math.isfinite(result["loss_last"])
+        encoder = FrameEncoder.load(exp / "learned_retrieval" / f"{g}_encoder.pt")
+        assert encoder.in_dim == (3 if region == "head" else 12) and encoder.dim == 4  # tiny: encoder_dim 4
+
+
+def _check_generator(exp: Path, gesture: str, region: str) -> None:
+    import numpy as np
+
+    from torchgesture import load_generator
+    from torchgesture.io import read_npz
+    from torchgesture.models import GRUGenerator
+
+    model = load_generator(exp / "gru" / "model.pt")
+    assert isinstance(model, GRUGenerator) and model.region == region and gesture in model.constraint_labels
+    motion = read_npz(exp / "gru_synth" / f"{gesture}.npz")
+    assert motion.regions[region].shape == (90, 3 if region == "head" else 12)
+    assert np.isfinite(np.asarray(motion.regions[region])).all()
+    motions = json.loads((exp / "gru_synth" / "compare.json").read_text())["motions"]
+    assert set(motions) == {"recorded", f"dbn:{gesture}", f"gru:{gesture}"}  # tiny: synth_baseline false
+    for row in motions.values():
+        assert row["seconds"] == pytest.approx(3.0) and row["detections"][gesture] >= 0
+        assert row["per_minute"][gesture] == pytest.approx(20 * row["detections"][gesture])
+
+
 @pytest.mark.parametrize("region", ["head", "hands"])
 def test_synthetic_recipes_end_to_end(region, tmp_path, shared_root):
     render = _gl_works()
@@ -204,16 +244,19 @@ def test_synthetic_recipes_end_to_end(region, tmp_path, shared_root):
             out = run_recipe(n, *common, "--exp", str(exp[n]), "--stop-stage", "7").stdout
             out += run_recipe(n, *common, "--exp", str(exp[n]), "--stage", "9").stdout
         assert "retrieving" not in out, f"{n} retrieved a sibling's gesture itself:\n{out}"
-        if i > 0:  # the siblings' inputs are the same: the DBN is trained once per region
-            assert "trained on the same inputs; copied it" in out, out
+        if i > 0:  # the siblings' inputs are the same: the DBN and the GRU are trained once per region
+            assert out.count("trained on the same inputs; copied it") == 2, out
         sources = dict(line.split(" ", 1) for line in (exp[n] / "dbn" / "sources.txt").read_text().splitlines())
         assert sources == {g: str(exp[g] / f"detections_{g}.csv") for g in names}
         _check_synthesis(exp[n], n, region, render)
+        _check_generator(exp[n], n, region)
+        _check_learned_retrieval(exp[n], [n], region)
     # a second run finds every stage done; a changed key reruns its stage only
     out = run_recipe(names[0], *common, "--exp", str(exp[names[0]]), "--stop-stage", "5").stdout
     assert out.count("done already") == 6, out
     if render:
-        out = run_recipe(names[0], *common, "--exp", str(exp[names[0]]), "--analyze-permutations", "20").stdout
+        out = run_recipe(names[0], *common, "--exp", str(exp[names[0]]), "--analyze-permutations", "20",
+                         "--stop-stage", "9").stdout
         assert out.count("done already") == 9 and "stage 9 analyze\n" in out, out
     if region == "head":  # the RESULTS.md writer
         results = tmp_path / "RESULTS.md"
@@ -221,6 +264,8 @@ def test_synthetic_recipes_end_to_end(region, tmp_path, shared_root):
                         str(results)], check=True, env=_env(), capture_output=True)
         text = results.read_text()
         assert "| nod | " in text and "(copied) " in text and "## Time per stage" in text, text
+        assert "## GRU generator (stage 10)" in text and "| gru:nod | " in text, text
+        assert "## Learned retrieval (stage 11)" in text and "10: " in text and "11: " in text, text
 
 
 def test_bandai_recipe(tmp_path):
@@ -231,9 +276,14 @@ def test_bandai_recipe(tmp_path):
     exp = tmp_path / "exp" / "bandai"
     render = _gl_works()
     common = ["--conf", "conf/tiny.yaml", "--exp", str(exp), "--data", str(tmp_path / "data")]
-    out = run_recipe("bandai", *common, "--stop-stage", "8" if render else "7").stdout
-    assert out.count("corpus has no speech") == 2  # stages 6 and 7
+    if render:
+        out = run_recipe("bandai", *common).stdout
+    else:  # no GL back end: everything but the render stage
+        out = run_recipe("bandai", *common, "--stop-stage", "7").stdout
+        out += run_recipe("bandai", *common, "--stage", "9").stdout
+    assert out.count("corpus has no speech") == 4  # stages 6, 7, 9 and 10
     _check_retrieval(exp, ["wave_both", "guide"], "hands")
+    _check_learned_retrieval(exp, ["wave_both", "guide"], "hands")
     corpus = Path((exp / "corpus.path").read_text().strip())
     splits = dict(line.split(",") for line in (corpus / "splits.csv").read_text().split()[1:])
     assert splits == {"bandai_examples": "examples", "bandai_tune_1": "tune", "bandai_search_1": "search"}

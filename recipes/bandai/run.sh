@@ -8,5 +8,5 @@
 recipe=bandai
 gesture="wave_both wave_left wave_right bye byebye guide"
 region=hands
-recipe_help="Bandai-Namco waves, bye, byebye and guide (hands), stages 0-5 and 8"
+recipe_help="Bandai-Namco waves, bye, byebye and guide (hands), stages 0-5, 8 and 11"
 . "$(dirname "$0")/../common/stages.sh" "$@"

@@ -10,7 +10,7 @@ flattened with ``_`` (``dbn: {states: 8}`` is ``dbn_states``). Output, one line 
 
 * ``KEY=VALUE`` (shell-quoted; booleans as ``true``/``false``, lists joined by spaces, ``null``
   as the empty string);
-* ``stage_hash=(H0 H1 ... H9)``: for stage ``k`` a digest of the keys that stage ``k`` and the
+* ``stage_hash=(H0 H1 ... H11)``: for stage ``k`` a digest of the keys that stage ``k`` and the
   stages before it read (by the key's prefix, :data:`STAGE_OF_PREFIX`), so a done-marker whose
   digest differs is stale — changing ``render_size`` reruns the render stage only.
 
@@ -37,8 +37,9 @@ import yaml
 STAGE_OF_PREFIX = {
     "corpus": 0, "gesture": 1, "gestures": 1, "region": 1, "reduce": 1, "segment": 2, "prefilter": 2,
     "retrieval": 3, "threshold": 3, "evaluate": 5, "dbn": 6, "synth": 7, "render": 8, "analyze": 9,
+    "gru": 10, "encoder": 11,
 }
-N_STAGES = 10
+N_STAGES = 12
 _KEY = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 

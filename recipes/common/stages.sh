@@ -3,7 +3,8 @@
 # run.sh sets   recipe (its directory name), gesture (one label, or several separated by spaces)
 #               and region (head|hands), then sources this file with its arguments.
 # Stages:       0 prepare   1 reduce   2 prefilter   3 tune   4 retrieve   5 evaluate
-#               6 train_dbn   7 synthesize   8 render   9 analyze
+#               6 train_dbn   7 synthesize   8 render   9 analyze   10 train_generator
+#               11 learned_retrieval
 # A stage that finishes writes exp/.done/N (the digest of the configuration it read, the files it
 # wrote, its duration) and its output to exp/log/stage_N.log; a later run skips it while the
 # digest matches. --stage N reruns N..stop-stage
@@ -17,9 +18,10 @@ recipe_dir=$(cd "$(dirname "${BASH_SOURCE[1]}")" && pwd)
 common=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 repo=$(cd "$common/../.." && pwd)
 
-stage_names=(prepare reduce prefilter tune retrieve evaluate train_dbn synthesize render analyze)
+stage_names=(prepare reduce prefilter tune retrieve evaluate train_dbn synthesize render analyze train_generator
+             learned_retrieval)
 # the stages each stage reads the outputs of (checked when it runs without them)
-stage_deps=("" "0" "0" "0" "3" "4" "4" "6" "4 7" "6")
+stage_deps=("" "0" "0" "0" "3" "4" "4" "6" "4 7" "6" "3 6 7" "0")
 
 help_message="usage: $0 [options] [--KEY VALUE ...]
 
@@ -28,7 +30,7 @@ Stages: $(for k in "${!stage_names[@]}"; do printf '%s %s  ' "$k" "${stage_names
 
 options:
   --stage N        first stage to run; N..stop-stage run even when done (default: 0, done stages skipped)
-  --stop-stage M   last stage to run (default 9)
+  --stop-stage M   last stage to run (default 11)
   --conf FILE      configuration over conf/default.yaml (default conf/default.yaml); e.g. conf/tiny.yaml
   --exp DIR        experiment directory (default $recipe_dir/exp/<conf name>)
   --data DIR       where corpora are built (default $recipe_dir/data)
@@ -36,7 +38,7 @@ options:
   -h, --help       this message"
 
 stage=0
-stop_stage=9
+stop_stage=11
 conf=$recipe_dir/conf/default.yaml
 exp=
 data=
@@ -333,6 +335,57 @@ stage_9() {  # analyze: the region's gestures against the discourse functions (t
     --regions "$region" --permutations "$analyze_permutations" --thumbnails "$analyze_thumbnails" \
     --no-progress --out "$exp/analysis"
   wrote "$exp/analysis/report.html"
+}
+
+stage_10() {  # train_generator: the Lightning GRU on stage 6's detections and training corpus, then
+              # synthesis from stage 7's held-out speech, compared with the DBN's
+  no_speech && return 0
+  need_cli train-generator
+  local dir=$exp/gru out=$exp/gru_synth train=$corpus g c sib constraints=("${gestures[@]}")
+  [ "$synth_baseline" = true ] && constraints+=(none)
+  [ -d "$exp/dbn/train_corpus" ] && train=$exp/dbn/train_corpus
+  rm -rf "$dir" "$out"
+  mkdir -p "$dir" "$out"
+  # the same inputs give the same model: take a sibling's instead of training it again
+  { cat "$exp/dbn/inputs.id"; echo "$gru_hidden $gru_layers $gru_epochs $gru_patience $gru_chunk_seconds $gru_seed"
+  } | sha1sum | cut -c1-16 > "$dir/inputs.id"
+  for g in $dbn_gestures; do
+    sib=$(sibling_exp "$g")
+    if [ -n "$sib" ] && [ "$sib" != "$exp" ] && [ -f "$sib/.done/10" ] && cmp -s "$sib/gru/inputs.id" "$dir/inputs.id"; then
+      cp "$sib/gru/model.pt" "$dir/model.pt"
+      echo "  $sib/gru/model.pt was trained on the same inputs; copied it"
+      break
+    fi
+  done
+  local cmds=()
+  if [ ! -f "$dir/model.pt" ]; then
+    cmds+=(torchgesture train-generator "$train" --detections "$exp/dbn/detections.csv" --region "$region"
+           --hidden "$gru_hidden" --layers "$gru_layers" --epochs "$gru_epochs" --patience "$gru_patience"
+           --chunk-seconds "$gru_chunk_seconds" --seed "$gru_seed" --quiet --out "$dir/model.pt" ---)
+  fi
+  local motions=("recorded=$exp/synth/recorded.npz")
+  for c in "${constraints[@]}"; do
+    cmds+=(torchgesture synthesize --model "$dir/model.pt" --audio "$exp/synth/speech.wav" --constraint "$c"
+           --out "$out/$c.npz" ---)
+    motions+=("dbn:$c=$exp/synth/$c.npz" "gru:$c=$out/$c.npz")
+  done
+  local thresholds=()
+  for g in "${gestures[@]}"; do thresholds+=("$exp/threshold_$g.json"); done
+  cmds+=(compare-synth "$corpus" "${retrieval_opts[@]}" --gesture "${gestures[@]}" --thresholds "${thresholds[@]}"
+         --motion "${motions[@]}" --out "$out/compare.json")
+  batch "${cmds[@]}"
+  wrote "$dir/inputs.id" "$dir/model.pt"
+  for c in "${constraints[@]}"; do wrote "$out/$c.npz"; done
+  wrote "$out/compare.json"
+}
+
+stage_11() {  # learned_retrieval: a frame encoder trained from the examples, plain vs encoded retrieval
+  rm -rf "$exp/learned_retrieval"
+  steps learned-retrieval "$corpus" "${retrieval_opts[@]}" --gesture "${gestures[@]}" --truth "$corpus/truth.csv" \
+    --folds "$threshold_folds" --steps "$encoder_steps" --dim "$encoder_dim" --encoder-sigma "$encoder_sigma" \
+    --gamma "$encoder_gamma" --temperature "$encoder_temperature" --seed "$encoder_seed" \
+    --out "$exp/learned_retrieval/{gesture}"
+  for g in "${gestures[@]}"; do wrote "$exp/learned_retrieval/$g.json" "$exp/learned_retrieval/${g}_encoder.pt"; done
 }
 
 # ---------------------------------------------------------------------------- driver

@@ -12,6 +12,11 @@ Steps (each writes its output atomically and prints one line saying what it wrot
 ``evaluate``     stage 5: Table-2-style report of detections against truth, per split.
 ``synth-inputs`` stage 7: the first seconds of the held-out session's speech and recorded motion.
 ``clips``        stage 8: cut the best detections (motion, speech, labels) into short clips.
+``compare-synth`` stage 10: detections per minute of the gestures in synthesized (and recorded)
+                 motion, by the retriever fitted on the corpus → compare.json.
+``learned-retrieval`` stage 11: train a frame encoder from the examples, and search with the plain
+                 and the encoded retriever (CV threshold on the tune sessions, P/R/F on the
+                 search sessions) → GESTURE.json, GESTURE_encoder.pt.
 ``corpus-id``    a fingerprint of a corpus (its CSVs and motion files), to tell whether another
                  recipe's detections were made on the same corpus.
 ``results``      RESULTS.md of a finished exp dir: what every stage reported, and its time.
@@ -20,7 +25,7 @@ Steps (each writes its output atomically and prints one line saying what it wrot
                  a stage that makes several calls pays it once).
 
 The retrieval steps build the same :class:`~torchgesture.retrieval.GestureRetriever` the
-``retrieve`` CLI builds (:func:`retriever`), so stages 1–3 and 4 agree.
+``retrieve`` CLI builds (:func:`retriever`), so stages 1–3, 4, 10 and 11 agree.
 """
 from __future__ import annotations
 
@@ -293,6 +298,131 @@ def step_synth_inputs(args) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# learned models (stages 10-11)
+
+
+def step_compare_synth(args) -> None:
+    """Detections per minute of each gesture in each ``--motion LABEL=NPZ`` clip (the DBN's and
+    the GRU's synthesized motion, the recorded motion), at the gesture's stage-3 threshold."""
+    from torchgesture.io import Corpus, read_npz
+
+    thresholds = {}
+    for path in args.thresholds:
+        t = json.loads(Path(path).read_text())
+        thresholds[t["gesture"]] = t["threshold"]
+    motions = {}
+    for item in args.motion:
+        label, sep, path = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--motion expects LABEL=NPZ, got {item!r}")
+        motions[label] = Path(path)
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        # the clips as the sessions of a corpus of their own (names without the labels' ':')
+        names = {}
+        for i, (label, path) in enumerate(motions.items()):
+            names[label] = f"clip{i:02d}"
+            os.symlink(path.resolve(), Path(tmp) / f"clip{i:02d}.npz")
+            clip = read_npz(path)
+            rows[label] = {"path": str(path), "seconds": clip.regions[args.region].shape[0] / clip.fps,
+                           "detections": {}, "per_minute": {}}
+        clips = Corpus(tmp)
+        for gesture in args.gesture:
+            if gesture not in thresholds:
+                raise SystemExit(f"no --thresholds file for {gesture}")
+            r = fitted(args, gesture)
+            # fitted on the corpus (normaliser, examples, prefilter, sigma); then search the clips
+            r.corpus_ = clips
+            for label, row in rows.items():
+                n = len(r.retrieve([names[label]], threshold=thresholds[gesture]))
+                row["detections"][gesture] = n
+                row["per_minute"][gesture] = 60 * n / row["seconds"]
+    write_json(args.out, {"region": args.region, "thresholds": thresholds, "motions": rows})
+    for gesture in args.gesture:
+        print(f"{args.out}: {gesture} detections/min in " +
+              ", ".join(f"{label} {row['per_minute'][gesture]:.1f}" for label, row in rows.items()) +
+              f" ({next(iter(rows.values()))['seconds']:.0f} s clips)")
+
+
+def _negative_windows(plain, retriever) -> tuple[list, list]:
+    """The reduced streams and their prefilter-passing candidate windows ``[start, length]``
+    (as ``benchmarks/learned_retrieval.py``), minus those overlapping one of the target's examples:
+    the encoder's negatives, no label but the examples' used."""
+    import torch
+
+    from torchgesture.reduce import reduce_span
+
+    streams, windows = [], []
+    for name in retriever.corpus_.names:
+        red = retriever.reduction(name)
+        sc = plain.score_session(name)
+        s, l = sc.passed.nonzero(as_tuple=True)
+        st, ln = sc.segmentation.starts[s], sc.segmentation.lengths[l]
+        ok = st + ln <= len(red)
+        for ex in retriever.examples_:
+            if ex.session == name:
+                lo, hi = reduce_span(red, round(ex.start * sc.fps), round(ex.end * sc.fps))
+                ok &= (st + ln <= lo) | (st >= hi)
+        if ok.any():
+            streams.append(red.frames.float())
+            windows.append(torch.stack([st[ok], ln[ok]], 1))
+    return streams, windows
+
+
+def step_learned_retrieval(args) -> None:
+    for gesture in args.gesture:
+        learned_one(args, gesture, out_path(args, gesture))
+
+
+def learned_one(args, gesture: str, stem: Path) -> None:
+    import time
+
+    from torchgesture.evaluate import precision_recall_f
+    from torchgesture.io.annotations import read_csv
+    from torchgesture.models.encoder import attach_encoder, train_encoder
+
+    tune, search = sessions_in(args.corpus, "tune"), sessions_in(args.corpus, "search")
+    if not tune or not search:
+        raise SystemExit(f"{args.corpus}/splits.csv: learned retrieval needs tune and search sessions")
+    truth = read_csv(args.truth)
+
+    def evaluate(r) -> dict:
+        fit = r.fit_threshold(truth, sessions=tune, n_folds=args.folds)
+        out = _prf(precision_recall_f(r.retrieve(search), truth, gesture, search))
+        return {**out, "threshold": fit.threshold, "tune_f": fit.test.f, "sigma": r.sigma_}
+
+    t0 = time.perf_counter()
+    plain = fitted(args, gesture)
+    result_plain = evaluate(plain)
+    t1 = time.perf_counter()
+    enc = fitted(args, gesture)
+    streams, windows = _negative_windows(plain, enc)
+    # the other gestures' examples (the contrast set) are the hard negatives
+    hard = [f[i, :n] for f, lens in enc.contrast_frames_.values() for i, n in enumerate(lens.tolist())]
+    t2 = time.perf_counter()
+    encoder, module = train_encoder(enc.example_frames_, enc.example_lengths_, streams, windows=windows,
+                                    hard_negatives=hard, steps=args.steps, dim=args.dim, sigma=args.encoder_sigma,
+                                    gamma=args.gamma, temperature=args.temperature, seed=args.seed, progress=False,
+                                    return_module=True)
+    t3 = time.perf_counter()
+    attach_encoder(enc, encoder, sigma=args.encoder_sigma)
+    result_enc = evaluate(enc)
+    t4 = time.perf_counter()
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    checkpoint = encoder.save(stem.with_name(f"{stem.name}_encoder.pt"))
+    result = {"gesture": gesture, "region": args.region, "n_examples": len(enc.examples_), "tune_sessions": tune,
+              "search_sessions": search, "steps": args.steps, "dim": args.dim, "seed": args.seed,
+              "loss_first": module.history[0][0], "loss_last": module.history[-1][0],
+              "plain": result_plain, "encoded": result_enc, "encoder": str(checkpoint),
+              "seconds": {"plain": t1 - t0, "train": t3 - t2, "encoded": t4 - t1}}
+    path = write_json(stem.with_name(f"{stem.name}.json"), result)
+    p, e = result_plain, result_enc
+    print(f"{path}: {gesture} search P/R/F plain {p['precision']:.2f}/{p['recall']:.2f}/{p['f']:.2f}, "
+          f"encoded {e['precision']:.2f}/{e['recall']:.2f}/{e['f']:.2f} (F {e['f'] - p['f']:+.2f}); "
+          f"encoder {args.steps} steps in {t3 - t2:.0f} s, loss {result['loss_first']:.3f} -> {result['loss_last']:.3f}")
+
+
+# --------------------------------------------------------------------------------------------
 # render helpers (stage 8)
 
 
@@ -431,8 +561,40 @@ def step_results(args) -> None:
     if (exp / "analysis" / "report.html").is_file():
         out += ["## Discourse functions (stage 9)", "", f"`{rel(exp / 'analysis' / 'report.html')}`:", ""]
         out += [f"- {tidy(line)}" for line in _log_lines(exp, 9, r"X2=|permutation|significant")] + [""]
+    if (exp / "gru" / "model.pt").is_file():
+        out += ["## GRU generator (stage 10)", ""]
+        trained = _log_lines(exp, 10, r"GRU generator, constraints")
+        for line in _log_lines(exp, 10, r"copied it"):  # the sibling's training summary
+            trained += [f"(copied) {t}" for t in _log_lines(Path(line.split()[0]).parents[1], 10,
+                                                            r"GRU generator, constraints")]
+        out += [f"- {tidy(line)}" for line in trained] + [""]
+        compare = exp / "gru_synth" / "compare.json"
+        if compare.is_file():
+            motions = json.loads(compare.read_text())["motions"]
+            first = next(iter(motions.values()))
+            out += [f"Detections per minute of the retrieved gestures (stage-3 thresholds) in the first "
+                    f"{first['seconds']:.0f} s of the held-out session: its recorded motion, and the motion the "
+                    "DBN (stage 7) and the GRU synthesize from its speech under each constraint.", "",
+                    "| motion | " + " | ".join(gestures) + " |", "|---|" + "---|" * len(gestures)]
+            out += [f"| {label} | " + " | ".join(f"{row['per_minute'][g]:.1f}" for g in gestures) + " |"
+                    for label, row in motions.items()] + [""]
+    learned = [exp / "learned_retrieval" / f"{g}.json" for g in gestures]
+    if all(p.is_file() for p in learned):
+        out += ["## Learned retrieval (stage 11)", "",
+                "A frame encoder trained from the examples (docs/learned-retrieval.md), attached to the same "
+                "retriever; both thresholds by CV on the tune sessions, P/R/F on the search sessions.", "",
+                "| gesture | plain P / R / F | encoded P / R / F | ΔF | tune CV F plain → encoded | steps | loss first "
+                "→ last | train s |", "|---|---|---|---|---|---|---|---|"]
+        for path in learned:
+            r = json.loads(path.read_text())
+            p, e = r["plain"], r["encoded"]
+            out.append(f"| {r['gesture']} | {p['precision']:.2f} / {p['recall']:.2f} / {p['f']:.2f} "
+                       f"| {e['precision']:.2f} / {e['recall']:.2f} / {e['f']:.2f} | {e['f'] - p['f']:+.2f} "
+                       f"| {p['tune_f']:.2f} → {e['tune_f']:.2f} | {r['steps']} "
+                       f"| {r['loss_first']:.3f} → {r['loss_last']:.3f} | {r['seconds']['train']:.0f} |")
+        out.append("")
     times = []
-    for k in range(10):
+    for k in range(12):
         marker = exp / ".done" / str(k)
         if marker.is_file():
             sec = [line.split()[1] for line in marker.read_text().splitlines() if line.startswith("seconds ")]
@@ -470,6 +632,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=0.0, help="0 = the whole session")
     p.add_argument("--out", type=Path, required=True, help="directory")
     p.set_defaults(run=step_synth_inputs)
+
+    p = sub.add_parser("compare-synth")
+    add_retrieval_arguments(p)
+    p.add_argument("--thresholds", type=Path, nargs="+", required=True, help="threshold JSONs of stage 3")
+    p.add_argument("--motion", nargs="+", required=True, metavar="LABEL=NPZ", help="the clips to search")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(run=step_compare_synth)
+
+    p = sub.add_parser("learned-retrieval")
+    add_retrieval_arguments(p)
+    p.add_argument("--truth", type=Path, required=True)
+    p.add_argument("--folds", type=int, default=3)
+    p.add_argument("--steps", type=int, default=60, help="encoder training steps")
+    p.add_argument("--dim", type=int, default=12, help="embedding dimension")
+    p.add_argument("--encoder-sigma", type=float, default=0.5, help="kernel width on the embeddings")
+    p.add_argument("--gamma", type=float, default=0.05, help="soft-DTAK smoothing")
+    p.add_argument("--temperature", type=float, default=0.05, help="InfoNCE temperature")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True,
+                   help="output stem ({gesture} is replaced): STEM.json and STEM_encoder.pt")
+    p.set_defaults(run=step_learned_retrieval)
 
     p = sub.add_parser("clips")
     p.add_argument("corpus", type=Path)

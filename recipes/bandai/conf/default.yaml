@@ -13,7 +13,7 @@ corpus_max_distractor_takes: 0    # distractor clips in all (0 = every one)
 corpus_tune_streams: 3            # fully annotated streams the threshold is cross-validated on
 corpus_search_streams: 3
 corpus_blend_s: 0.5               # interpolation between consecutive clips
-corpus_speech: false              # no speech: stages 6, 7, 9 are skipped
+corpus_speech: false              # no speech: stages 6, 7, 9, 10 are skipped
 
 # stages 1-4: retrieval (the paper's settings; torchgesture retrieve fixes the reduce_, segment_
 # and prefilter_ keys at these values)
@@ -34,3 +34,12 @@ render_size: 640x480
 render_fps: 30
 render_examples: 3
 render_pad: 0.5
+
+# stage 11: learned retrieval (a frame encoder trained through soft DTAK, docs/learned-retrieval.md);
+# stage 10 (the GRU generator) needs speech and is skipped
+encoder_steps: 60             # training steps (60 beat 300 on these streams there)
+encoder_dim: 12               # embedding dimension
+encoder_sigma: 0.5            # DTAK kernel width on the unit-sphere embeddings
+encoder_gamma: 0.05           # soft-DTAK smoothing
+encoder_temperature: 0.05     # InfoNCE temperature
+encoder_seed: 0

@@ -11,3 +11,5 @@ render_size: 96x72
 render_fps: 10
 render_examples: 1
 render_pad: 0.2
+encoder_steps: 5
+encoder_dim: 4

@@ -13,3 +13,9 @@ render_examples: 1
 render_pad: 0.2
 analyze_permutations: 50
 analyze_thumbnails: 0
+gru_hidden: 8
+gru_epochs: 2
+gru_patience: 1
+gru_chunk_seconds: 2.0
+encoder_steps: 5
+encoder_dim: 4

@@ -1,6 +1,7 @@
 # Recipe regress: the regress gesture (hands circling toward the body) (hands) on the synthetic corpus.
 # Each key's prefix names the stage that first reads it (corpus 0, reduce 1, segment and
-# prefilter 2, retrieval and threshold 3, evaluate 5, dbn 6, synth 7, render 8, analyze 9):
+# prefilter 2, retrieval and threshold 3, evaluate 5, dbn 6, synth 7, render 8, analyze 9,
+# gru 10, encoder 11):
 # changing a key reruns that stage and the ones after it. run.sh sets gesture and region.
 # Override any key on the command line: ./run.sh --retrieval-sigma 0.2. See docs/recipes.md.
 
@@ -49,3 +50,20 @@ render_pad: 0.5               # seconds of context around each
 analyze_tier: discourse       # the discourse-function tier (discourse.csv)
 analyze_permutations: 1000    # permutations of the association tests
 analyze_thumbnails: 1         # contact sheets of the best detections per gesture
+
+# stage 10: the learned generator (torchgesture train-generator: a Lightning GRU), trained on
+# stage 6's detections and sessions, synthesizing from stage 7's speech
+gru_hidden: 64                # GRU hidden size
+gru_layers: 1
+gru_epochs: 30                # epochs at most (early stopping on a held-out share of the runs)
+gru_patience: 5               # epochs without a better validation loss before stopping
+gru_chunk_seconds: 4.0        # training chunk length
+gru_seed: 0
+
+# stage 11: learned retrieval (a frame encoder trained through soft DTAK, docs/learned-retrieval.md)
+encoder_steps: 60             # training steps (60 beat 300 on the held-out streams there)
+encoder_dim: 12               # embedding dimension
+encoder_sigma: 0.5            # DTAK kernel width on the unit-sphere embeddings
+encoder_gamma: 0.05           # soft-DTAK smoothing
+encoder_temperature: 0.05     # InfoNCE temperature
+encoder_seed: 0
