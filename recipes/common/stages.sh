@@ -223,6 +223,22 @@ stage_5() {  # evaluate: Table-2-style report
   wrote "$exp/report.md" "$exp/report.csv"
 }
 
+# reuse_sibling_model STAGE DIR: copy a sibling exp's DIR/model.pt when its stage STAGE trained it
+# on the same inputs (DIR/inputs.id), so each region trains one model
+reuse_sibling_model() {
+  local stage=$1 sub=$2 g sib
+  for g in $dbn_gestures; do
+    sib=$(sibling_exp "$g")
+    if [ -n "$sib" ] && [ "$sib" != "$exp" ] && [ -f "$sib/.done/$stage" ] &&
+       cmp -s "$sib/$sub/inputs.id" "$exp/$sub/inputs.id"; then
+      cp "$sib/$sub/model.pt" "$exp/$sub/model.pt"
+      echo "  $sib/$sub/model.pt was trained on the same inputs; copied it"
+      return 0
+    fi
+  done
+  return 1
+}
+
 stage_6() {  # train_dbn: on the detections of every gesture of the region (dbn_gestures)
   no_speech && return 0
   need_cli train-dbn
@@ -266,14 +282,7 @@ stage_6() {  # train_dbn: on the detections of every gesture of the region (dbn_
   # the same inputs give the same model: take a sibling's instead of training it again
   { cat "$dir/detections.csv"; (cd "$train" && ls); echo "$region $dbn_states $dbn_iterations $dbn_covariance $dbn_seed"
   } | sha1sum | cut -c1-16 > "$dir/inputs.id"
-  for g in $dbn_gestures; do
-    sib=$(sibling_exp "$g")
-    if [ -n "$sib" ] && [ "$sib" != "$exp" ] && [ -f "$sib/.done/6" ] && cmp -s "$sib/dbn/inputs.id" "$dir/inputs.id"; then
-      cp "$sib/dbn/model.pt" "$dir/model.pt"
-      echo "  $sib/dbn/model.pt was trained on the same inputs; copied it"
-      break
-    fi
-  done
+  reuse_sibling_model 6 dbn || true
   if [ ! -f "$dir/model.pt" ]; then
     tg train-dbn "$train" --detections "$dir/detections.csv" --region "$region" --states "$dbn_states" \
       --max-iter "$dbn_iterations" --covariance "$dbn_covariance" --seed "$dbn_seed" --quiet --out "$dir/model.pt"
@@ -341,7 +350,7 @@ stage_10() {  # train_generator: the Lightning GRU on stage 6's detections and t
               # synthesis from stage 7's held-out speech, compared with the DBN's
   no_speech && return 0
   need_cli train-generator
-  local dir=$exp/gru out=$exp/gru_synth train=$corpus g c sib constraints=("${gestures[@]}")
+  local dir=$exp/gru out=$exp/gru_synth train=$corpus g c constraints=("${gestures[@]}")
   [ "$synth_baseline" = true ] && constraints+=(none)
   [ -d "$exp/dbn/train_corpus" ] && train=$exp/dbn/train_corpus
   rm -rf "$dir" "$out"
@@ -349,14 +358,7 @@ stage_10() {  # train_generator: the Lightning GRU on stage 6's detections and t
   # the same inputs give the same model: take a sibling's instead of training it again
   { cat "$exp/dbn/inputs.id"; echo "$gru_hidden $gru_layers $gru_epochs $gru_patience $gru_chunk_seconds $gru_seed"
   } | sha1sum | cut -c1-16 > "$dir/inputs.id"
-  for g in $dbn_gestures; do
-    sib=$(sibling_exp "$g")
-    if [ -n "$sib" ] && [ "$sib" != "$exp" ] && [ -f "$sib/.done/10" ] && cmp -s "$sib/gru/inputs.id" "$dir/inputs.id"; then
-      cp "$sib/gru/model.pt" "$dir/model.pt"
-      echo "  $sib/gru/model.pt was trained on the same inputs; copied it"
-      break
-    fi
-  done
+  reuse_sibling_model 10 gru || true
   local cmds=()
   if [ ! -f "$dir/model.pt" ]; then
     cmds+=(torchgesture train-generator "$train" --detections "$exp/dbn/detections.csv" --region "$region"
