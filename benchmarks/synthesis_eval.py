@@ -38,7 +38,6 @@ k-means, Lightning). Writes section ``synthesis`` of docs/results.md and two fig
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import datetime
 import math
@@ -194,18 +193,14 @@ def detect(retriever, motions: dict[str, torch.Tensor], region: str, fps: float,
            threshold: float | None = None) -> dict[str, list[Span]]:
     """Run a fitted retriever (its examples, normalisation and threshold) over synthesized clips:
     ``{clip name: detections}``. The clips are written as NPZ sessions of a corpus of their own,
-    which a copy of the retriever searches instead of its training corpus. ``threshold=-inf``
-    returns every scored candidate (to apply several thresholds)."""
-    from torchgesture.io import Corpus
+    which the retriever searches (:meth:`GestureRetriever.search`). ``threshold=-inf`` returns
+    every scored candidate (to apply several thresholds)."""
     from torchgesture.io.npz import write_npz
 
     folder.mkdir(parents=True, exist_ok=True)
     for name, m in motions.items():
         write_npz(folder / f"{name}.npz", {region: m}, fps)
-    r = copy.deepcopy(retriever)
-    # the retriever's public API searches the sessions of its corpus: point it at the clips
-    r.corpus_ = Corpus(folder)
-    found = r.retrieve(list(motions), threshold=threshold)
+    found = retriever.search(folder, list(motions), threshold=threshold)
     return {name: [d for d in found if d.session == name] for name in motions}
 
 

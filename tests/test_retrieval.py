@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,13 @@ from torchgesture.io.annotations import read_csv, write_csv
 from torchgesture.io.npz import write_npz
 from torchgesture.reduce import Reduction
 from torchgesture.retrieval import (
-    GestureRetriever, SessionScores, apply_threshold, best_threshold, candidate_spans, fit_threshold, greedy_nms,
+    GestureRetriever,
+    SessionScores,
+    apply_threshold,
+    best_threshold,
+    candidate_spans,
+    fit_threshold,
+    greedy_nms,
     loo_scores,
 )
 from torchgesture.segment import multiscale_segments
@@ -233,6 +240,23 @@ def test_retrieval_beats_chance(fitted, corpus, label, floor, margin):
     for d in det:
         by_session.setdefault(d.session, []).append(d)
     assert all(a.end <= b.start for ds in by_session.values() for a, b in zip(ds, ds[1:]))
+
+
+def test_search_another_corpus_is_retrieve_there(fitted, corpus, tmp_path):
+    import shutil
+
+    r = fitted["nod"]
+    cached = set(r._scores)
+    for name in ("synth_001", "synth_002"):
+        shutil.copy(corpus / f"{name}.bvh", tmp_path / f"{name}.bvh")
+    found = r.search(tmp_path)
+    assert found and {d.session for d in found} <= {"synth_001", "synth_002"}
+    assert found == r.retrieve(["synth_001", "synth_002"])
+    assert r.search(tmp_path, ["synth_002"], threshold=-math.inf) == r.candidates("synth_002")
+    assert r.corpus_.root == Path(corpus) and set(r._scores) <= cached | {"synth_001", "synth_002"}
+    write_npz(tmp_path / "hands_only.npz", {"hands": torch.zeros(90, 12)}, 30.0)
+    with pytest.raises(FormatError, match="head"):
+        r.search(tmp_path, ["hands_only"])
 
 
 def test_contrast_on_and_off(fitted, corpus):

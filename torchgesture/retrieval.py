@@ -819,6 +819,26 @@ class GestureRetriever(nn.Module):
             out += apply_threshold(self.candidates(name, contrast), t)
         return out
 
+    def search(self, corpus: Corpus | str | os.PathLike, sessions: Iterable[str] | None = None,
+               threshold: float | None = None, contrast: bool | None = None, progress: bool = False) -> list[Span]:
+        """Run this fitted detector over the sessions of another corpus, e.g. synthesized motion.
+
+        The same examples, normalisation, prefilter, σ and :attr:`decision_threshold` as
+        :meth:`retrieve`; the fitted corpus and its caches are left as they are.
+
+        Args:
+            corpus: a :class:`~torchgesture.io.Corpus` or its directory.
+            sessions, threshold, contrast, progress: as :meth:`retrieve`.
+
+        Returns:
+            spans (seconds, original stream) sorted by session and start, ``score`` = median DTAK.
+        """
+        self._check_fitted()
+        other = copy.copy(self)  # shares the fitted state; gets its own corpus and caches
+        other.corpus_ = corpus if isinstance(corpus, Corpus) else Corpus(corpus)
+        other._streams, other._reductions, other._scores = {}, {}, {}
+        return other.retrieve(sessions, threshold, contrast, progress)
+
     def forward(self, name: str) -> list[Span]:
         """Detections in one session at :attr:`decision_threshold`."""
         return self.retrieve([name])

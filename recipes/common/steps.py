@@ -330,11 +330,10 @@ def step_compare_synth(args) -> None:
         for gesture in args.gesture:
             if gesture not in thresholds:
                 raise SystemExit(f"no --thresholds file for {gesture}")
-            r = fitted(args, gesture)
             # fitted on the corpus (normaliser, examples, prefilter, sigma); then search the clips
-            r.corpus_ = clips
+            r = fitted(args, gesture)
             for label, row in rows.items():
-                n = len(r.retrieve([names[label]], threshold=thresholds[gesture]))
+                n = len(r.search(clips, [names[label]], threshold=thresholds[gesture]))
                 row["detections"][gesture] = n
                 row["per_minute"][gesture] = 60 * n / row["seconds"]
     write_json(args.out, {"region": args.region, "thresholds": thresholds, "motions": rows})
