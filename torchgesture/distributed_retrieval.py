@@ -245,21 +245,13 @@ def _open_corpus(root: str, profile, names: list[str], cache_size: int) -> Corpu
 def _dumps(retriever: GestureRetriever) -> bytes:
     """The fitted retriever as pickle bytes, its per-session caches left out (ranks recompute
     exactly what they need; the reduction has no randomness)."""
-    light = _copy_without_caches(retriever)
+    light = retriever.without_caches()
     buf = io.BytesIO()
     pickler = pickle.Pickler(buf, protocol=pickle.HIGHEST_PROTOCOL)
     pickler.dispatch_table = copyreg.dispatch_table.copy()
     pickler.dispatch_table[Corpus] = _reduce_corpus
     pickler.dump(light)
     return buf.getvalue()
-
-
-def _copy_without_caches(retriever: GestureRetriever) -> GestureRetriever:
-    import copy
-
-    light = copy.copy(retriever)  # shallow: shares the fitted state, not the cache dicts below
-    light._streams, light._reductions, light._scores = {}, {}, {}
-    return light
 
 
 class _OnDevice(nn.Module):

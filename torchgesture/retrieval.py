@@ -834,10 +834,17 @@ class GestureRetriever(nn.Module):
             spans (seconds, original stream) sorted by session and start, ``score`` = median DTAK.
         """
         self._check_fitted()
-        other = copy.copy(self)  # shares the fitted state; gets its own corpus and caches
+        other = self.without_caches()
         other.corpus_ = corpus if isinstance(corpus, Corpus) else Corpus(corpus)
-        other._streams, other._reductions, other._scores = {}, {}, {}
         return other.retrieve(sessions, threshold, contrast, progress)
+
+    def without_caches(self) -> "GestureRetriever":
+        """A shallow copy sharing the fitted state but not the per-session caches (streams,
+        reductions, scores), e.g. to search another corpus or to ship the retriever to other
+        processes; every session it scores is recomputed (the reduction has no randomness)."""
+        other = copy.copy(self)
+        other._streams, other._reductions, other._scores = {}, {}, {}
+        return other
 
     def forward(self, name: str) -> list[Span]:
         """Detections in one session at :attr:`decision_threshold`."""
