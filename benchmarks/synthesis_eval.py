@@ -82,6 +82,7 @@ class Config:
     dbn_iter: int = 100
     gru_epochs: int = 100
     seconds: float = 0.0          # crop each driving recording to this many seconds (0: whole)
+    velocity_head: bool = False   # head detectors on angles + frame velocities (label-quality check)
     progress: bool = True
 
     @classmethod
@@ -121,13 +122,17 @@ def splits(corpus: Path) -> tuple[dict[str, str], list[str], list[str]]:
     return split, sorted(split), sorted(n for n, s in split.items() if s == "search")
 
 
-def retrieve_all(corpus: Path, progress: bool) -> dict[str, tuple[object, list[Span]]]:
+def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> dict[str, tuple[object, list[Span]]]:
     """``{gesture: (fitted GestureRetriever, detections over every session)}``, threshold by
-    3-fold CV on the tune sessions."""
+    3-fold CV on the tune sessions. ``velocity_head``: the head detectors see the angles with their
+    frame velocities appended (the ``+velocity`` variant of ``benchmarks/retrieval_peers.py``,
+    far more precise on the synthetic head), to check how much the labels' quality matters."""
     from torchgesture.evaluate import precision_recall_f
     from torchgesture.io.annotations import read_csv
     from torchgesture.retrieval import GestureRetriever
 
+    if velocity_head:
+        from benchmarks.retrieval_peers import _VelocityRetriever
     split = splits(corpus)[0]
     tune = sorted(n for n, s in split.items() if s == "tune")
     truth = read_csv(corpus / "truth.csv")
@@ -135,7 +140,8 @@ def retrieve_all(corpus: Path, progress: bool) -> dict[str, tuple[object, list[S
     for region, gestures in GESTURES.items():
         for g in gestures:
             t0 = time.perf_counter()
-            r = GestureRetriever.default().fit(corpus, corpus / "examples.csv", g, region)
+            cls = _VelocityRetriever if velocity_head and region == "head" else GestureRetriever
+            r = cls.default().fit(corpus, corpus / "examples.csv", g, region)
             r.fit_threshold([s for s in truth if s.session in tune], sessions=tune)
             found = r.retrieve(progress=progress)
             p = precision_recall_f(found, truth, g, sorted(split))
@@ -497,7 +503,7 @@ def run(cfg: Config, work: Path, data_dir: Path, wavs: list[Path] | None = None,
         f"({time.perf_counter() - t0:.0f} s)")
 
     t0 = stage("2/6 retrieval of the five gestures (threshold by 3-fold CV on the tune sessions)")
-    detections = retrieve_all(corpus, cfg.progress)
+    detections = retrieve_all(corpus, cfg.progress, cfg.velocity_head)
     log(f"({time.perf_counter() - t0:.0f} s)")
 
     t0 = stage("3/6 training the DBN and the GRU (head, hands) on the retrieved gestures")
@@ -616,8 +622,12 @@ def main(argv=None) -> dict:
     p.add_argument("--wavs", type=Path, nargs="+", default=None, help="driving speech (default: the five BEAT2 WAVs)")
     p.add_argument("--no-write", action="store_true", help="do not write docs/results.md and its figures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--velocity-head", action="store_true",
+                   help="head detectors on angles + frame velocities: the label-quality check of docs/dbn.md "
+                        "(prints only, writes no docs)")
     args = p.parse_args(argv)
     cfg = (Config.quick if args.quick else Config)(seed=args.seed, progress=not args.quiet,
+                                                    velocity_head=args.velocity_head,
                                                     **({"minutes": args.minutes} if args.minutes else {}))
     torch.manual_seed(args.seed)
     data_dir = args.data / "beat2-sample"
@@ -628,7 +638,7 @@ def main(argv=None) -> dict:
             f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}; torch {torch.__version__}; work {work}")
         res = run(cfg, work, data_dir, args.wavs, args.corpus)
         t0 = stage("6/6 report")
-        to_docs = not (args.quick or args.no_write)
+        to_docs = not (args.quick or args.no_write or args.velocity_head)
         if to_docs:
             sys.path.insert(0, str(ROOT / "benchmarks"))
             from _results import figure_path, write_section
