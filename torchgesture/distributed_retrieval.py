@@ -45,7 +45,7 @@ from torch import nn
 from .errors import FormatError
 from .io.session import Corpus
 from .io.spans import Span
-from .retrieval import GestureRetriever, ThresholdFit, _read_spans, apply_threshold, fit_threshold
+from .retrieval import GestureRetriever, ThresholdFit, apply_threshold
 
 __all__ = ["SessionCandidates", "SessionDataset", "BalancedSessionSampler", "balanced_shards", "session_frames",
            "RetrievalModule", "gather_candidates", "global_rank", "fit_threshold_gathered", "retrieve_sharded",
@@ -532,18 +532,6 @@ def _raise_errors(records: Sequence[SessionCandidates]) -> None:
 # ------------------------------------------------------------------------------ the decision
 
 
-def _tune_sessions(retriever: GestureRetriever, truth, sessions: Iterable[str] | None):
-    """The annotations and the annotated sessions, checked as :meth:`GestureRetriever.fit_threshold` does."""
-    spans, where = _read_spans(truth, "annotations")
-    names = sorted({s.session for s in spans} if sessions is None else set(sessions))
-    missing = [n for n in names if n not in retriever.corpus_]
-    if missing:
-        raise FormatError(where, f"annotated session(s) {', '.join(missing)} not in corpus {retriever.corpus_.root}")
-    if not names:
-        raise FormatError(where, "no annotated sessions")
-    return spans, names
-
-
 def fit_threshold_gathered(retriever: GestureRetriever, truth, gathered: Mapping[str, SessionCandidates],
                            sessions: Iterable[str] | None = None, n_folds: int = 3,
                            rule: str = "overlap") -> ThresholdFit:
@@ -557,15 +545,12 @@ def fit_threshold_gathered(retriever: GestureRetriever, truth, gathered: Mapping
         sessions: the fully annotated sessions; default: the sessions named in ``truth``.
         n_folds, rule: see :func:`~torchgesture.retrieval.fit_threshold`.
     """
-    spans, names = _tune_sessions(retriever, truth, sessions)
+    spans, names = retriever._tune_spans(truth, sessions)
     absent = [n for n in names if n not in gathered]
     if absent:
         raise ValueError(f"annotated session(s) {', '.join(absent)} were not scored (pass them to gather_candidates)")
-    cands = [c for n in names for c in gathered[n].candidates]
-    durations = {n: gathered[n].duration for n in names}
-    target = [s for s in spans if s.label == retriever.label_ and s.session in durations]
-    retriever.threshold_fit_ = fit_threshold(cands, target, durations, n_folds, rule)
-    return retriever.threshold_fit_
+    return retriever._fit_threshold_on(spans, {n: gathered[n].candidates for n in names},
+                                       {n: gathered[n].duration for n in names}, n_folds, rule)
 
 
 def retrieve_sharded(retriever: GestureRetriever, sessions: Iterable[str] | None = None, tune=None,
@@ -620,7 +605,7 @@ def retrieve_sharded(retriever: GestureRetriever, sessions: Iterable[str] | None
     names = _session_names(retriever, sessions)
     todo = list(names)
     if tune is not None and threshold is None:
-        tune_spans, tuned = _tune_sessions(retriever, tune, tune_sessions)
+        tune_spans, tuned = retriever._tune_spans(tune, tune_sessions)
         tune_sessions = tuned  # the checked list, so the CSV is read once here
         todo += [n for n in tuned if n not in set(names)]
     gathered = gather_candidates(retriever, todo, contrast=contrast, accelerator=accelerator, devices=devices,

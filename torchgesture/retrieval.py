@@ -783,6 +783,12 @@ class GestureRetriever(nn.Module):
             contrast: override the retriever's ``contrast`` setting.
         """
         self._check_fitted()
+        spans, names = self._tune_spans(truth, sessions)
+        return self._fit_threshold_on(spans, {n: self.candidates(n, contrast) for n in names},
+                                      {n: self.score_session(n).duration for n in names}, n_folds, rule)
+
+    def _tune_spans(self, truth, sessions: Iterable[str] | None) -> tuple[list[Span], list[str]]:
+        """The annotations (spans or a CSV) and the sorted annotated sessions, checked against the corpus."""
         spans, where = _read_spans(truth, "annotations")
         names = sorted({s.session for s in spans} if sessions is None else set(sessions))
         missing = [n for n in names if n not in self.corpus_]
@@ -790,8 +796,12 @@ class GestureRetriever(nn.Module):
             raise FormatError(where, f"annotated session(s) {', '.join(missing)} not in corpus {self.corpus_.root}")
         if not names:
             raise FormatError(where, "no annotated sessions")
-        cands = [c for n in names for c in self.candidates(n, contrast)]
-        durations = {n: self.score_session(n).duration for n in names}
+        return spans, names
+
+    def _fit_threshold_on(self, spans: Sequence[Span], candidates: Mapping[str, Sequence[Span]],
+                          durations: Mapping[str, float], n_folds: int, rule: str) -> ThresholdFit:
+        """Set ``threshold_fit_`` from each annotated session's candidates and duration (in session order)."""
+        cands = [c for n in durations for c in candidates[n]]
         target = [s for s in spans if s.label == self.label_ and s.session in durations]
         self.threshold_fit_ = fit_threshold(cands, target, durations, n_folds, rule)
         return self.threshold_fit_

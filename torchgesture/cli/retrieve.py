@@ -125,9 +125,8 @@ def run(args) -> int:
     if world > 1 or args.accelerator == "gpu":  # one GPU too goes through Lightning
         from ..distributed_retrieval import fit_threshold_gathered, gather_candidates, global_rank
 
-        unknown = sorted(n for n in todo if n not in corpus)
-        if unknown:  # before the launch: the message fit_threshold gives
-            raise FormatError(args.tune, f"annotated session(s) {', '.join(unknown)} not in corpus {corpus.root}")
+        if tune is not None:  # before the launch, the check fit_threshold makes
+            retriever._tune_spans(args.tune, None)
         if len(set(todo)) < world:
             raise FormatError("--devices", f"{len(set(todo))} session(s) to score cannot be shared by {world} ranks "
                               f"({args.devices} device(s) x {args.num_nodes} node(s)); use fewer")
