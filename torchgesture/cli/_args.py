@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive", "non_negative", "positive_int", "count"]
+__all__ = ["positive", "non_negative", "positive_int", "count", "level", "fraction"]
 
 
 def _number(text: str) -> float:
@@ -57,4 +57,28 @@ def count(text: str) -> int:
     value = _integer(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def level(text: str) -> float:
+    """A number in (0, 1), e.g. a significance level.
+
+    >>> level("0.05")
+    0.05
+    """
+    value = positive(text)
+    if value >= 1:
+        raise argparse.ArgumentTypeError(f"expected a level in (0, 1), got {text!r}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """A number in [0, 1), e.g. a share held out.
+
+    >>> fraction("0")
+    0.0
+    """
+    value = non_negative(text)
+    if value >= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
     return value

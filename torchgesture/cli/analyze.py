@@ -19,19 +19,10 @@ examples:
 """
 from __future__ import annotations
 
-import argparse
-
-from ._args import count, positive, positive_int
+from ._args import count, level, positive, positive_int
 
 NAME = "analyze"
 HELP = "relate detected gestures to discourse functions (plots, permutation tests, HTML report)"
-
-
-def _alpha(text: str) -> float:
-    value = positive(text)
-    if value >= 1:
-        raise argparse.ArgumentTypeError(f"expected a level in (0, 1), got {text!r}")
-    return value
 
 
 def add_arguments(parser) -> None:
@@ -50,7 +41,7 @@ def add_arguments(parser) -> None:
                              "the discourse labels among each session's spans")
     parser.add_argument("--seed", type=count, default=0, help="seed of the permutations (default 0)")
     parser.add_argument("--fps", type=positive, default=100.0, help="analysis frame rate in Hz (default 100)")
-    parser.add_argument("--alpha", type=_alpha, default=0.05, help="significance level of the marked cells (default 0.05)")
+    parser.add_argument("--alpha", type=level, default=0.05, help="significance level of the marked cells (default 0.05)")
     parser.add_argument("--regions", nargs="+", choices=("head", "hands"), default=["head", "hands"],
                         help="regions to analyse (default: head hands)")
     parser.add_argument("--thumbnails", type=count, default=1,

@@ -52,11 +52,8 @@ def run(args) -> int:
     from ..dbn import ConstrainedDBN
     from ..errors import TorchGestureError
     from ..features import ZNorm
-    from ..generators import training_sequences
 
-    data = training_sequences(args.corpus, args.detections, args.region, fps=args.fps, labels=args.labels,
-                              profile=args.profile, progress=not args.quiet)
-    report_data(data, args.quiet)
+    data = training_data(args)
     labels, fps = data.labels, data.fps
     speech, motion, constraint = data.runs()
 
@@ -82,10 +79,16 @@ def run(args) -> int:
     return 0
 
 
-def report_data(data, quiet: bool) -> None:
-    """The warnings every trainer prints about its :class:`~torchgesture.generators.TrainingSequences`."""
+def training_data(args):
+    """The :class:`~torchgesture.generators.TrainingSequences` every trainer reads from its
+    corpus/detections/region/fps/labels/profile arguments, with the warnings it prints about them."""
+    from ..generators import training_sequences
+
+    data = training_sequences(args.corpus, args.detections, args.region, fps=args.fps, labels=args.labels,
+                              profile=args.profile, progress=not args.quiet)
     if data.unknown:
         print(f"warning: detections name sessions not in the corpus (ignored): {', '.join(data.unknown[:5])}"
               f"{', ...' if len(data.unknown) > 5 else ''}")
-    if data.skipped and not quiet:
+    if data.skipped and not args.quiet:
         print(f"skipped {len(data.skipped)} session(s) without the {data.region} region or audio")
+    return data

@@ -11,20 +11,11 @@ example:
 """
 from __future__ import annotations
 
-import argparse
-
-from ._args import non_negative, positive, positive_int
+from ._args import fraction, non_negative, positive, positive_int
 
 
 NAME = "train-generator"
 HELP = "train a learned motion generator (a GRU) on retrieved gestures, with Lightning"
-
-
-def _fraction(text: str) -> float:
-    value = non_negative(text)
-    if value >= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
-    return value
 
 
 def add_arguments(parser) -> None:
@@ -47,7 +38,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--lr", type=positive, default=3e-3, help="AdamW learning rate (default 3e-3)")
     parser.add_argument("--velocity-weight", type=non_negative, default=1.0,
                         help="weight of the velocity term of the loss (default 1)")
-    parser.add_argument("--val-fraction", type=_fraction, default=0.2,
+    parser.add_argument("--val-fraction", type=fraction, default=0.2,
                         help="share of the speaking runs held out for early stopping (default 0.2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
     parser.add_argument("--checkpoint-dir", default=None, help="keep Lightning checkpoints and a CSV log here")
@@ -60,13 +51,10 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from ..errors import TorchGestureError
-    from ..generators import training_sequences
     from ..models import GRUGenerator
-    from .train_dbn import report_data
+    from .train_dbn import training_data
 
-    data = training_sequences(args.corpus, args.detections, args.region, fps=args.fps, labels=args.labels,
-                              profile=args.profile, progress=not args.quiet)
-    report_data(data, args.quiet)
+    data = training_data(args)
     speech, motion, constraint = data.runs()
     model = GRUGenerator(n_constraints=len(data.labels), hidden_size=args.hidden, num_layers=args.layers,
                          chunk_frames=max(2, round(args.chunk_seconds * data.fps)), batch_size=args.batch_size,
