@@ -21,8 +21,9 @@ from torchgesture.dtak import (
 BACKENDS = ["torch", "numba"]
 
 
-def ref_dtak(x, y, sigma) -> float:
-    """dtakFord (unit frame weights, no local constraint), one cell at a time."""
+def ref_dtak(x, y, sigma, warp=1.0) -> float:
+    """dtakFord (unit frame weights, no local constraint), one cell at a time; ``warp`` weighs
+    the vertical and horizontal steps (1: Zhou's)."""
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     lx, ly = len(x), len(y)
@@ -33,16 +34,16 @@ def ref_dtak(x, y, sigma) -> float:
             if i == 0 and j == 0:
                 u[i, j] = 2 * k
             elif i == 0:
-                u[i, j] = u[i, j - 1] + k
+                u[i, j] = u[i, j - 1] + warp * k
             elif j == 0:
-                u[i, j] = u[i - 1, j] + k
+                u[i, j] = u[i - 1, j] + warp * k
             else:
-                u[i, j] = max(u[i - 1, j] + k, u[i - 1, j - 1] + 2 * k, u[i, j - 1] + k)
+                u[i, j] = max(u[i - 1, j] + warp * k, u[i - 1, j - 1] + 2 * k, u[i, j - 1] + warp * k)
     return u[-1, -1] / (lx + ly)
 
 
-def ref_cdist(x, xl, y, yl, sigma) -> np.ndarray:
-    return np.array([[ref_dtak(x[n, :xl[n]], y[m, :yl[m]], sigma) for m in range(len(y))]
+def ref_cdist(x, xl, y, yl, sigma, warp=1.0) -> np.ndarray:
+    return np.array([[ref_dtak(x[n, :xl[n]], y[m, :yl[m]], sigma, warp) for m in range(len(y))]
                      for n in range(len(x))])
 
 
@@ -130,6 +131,35 @@ def test_multiscale_equals_dtak_of_segments(gen, backend):
     expect = np.array([[[ref_dtak(stream[s:s + ln], ex[e, :el[e]], 0.8) for e in range(3)]
                         for ln in lengths.tolist()] for s in starts.tolist()])
     np.testing.assert_allclose(out.numpy(), expect, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("warp", [0.0, 0.4])
+def test_warp_weight_matches_reference(gen, backend, warp):
+    x, xl = _batch(gen, 4, 7, 3)
+    y, yl = _batch(gen, 3, 6, 3)
+    out = cdist_dtak(x, y, 0.9, xl, yl, backend=backend, warp_weight=warp)
+    np.testing.assert_allclose(out.numpy(), ref_cdist(x, xl, y, yl, 0.9, warp), rtol=0, atol=1e-12)
+    stream = torch.randn(30, 3, generator=gen, dtype=torch.float64)
+    starts, lengths = torch.tensor([7, 0, 15]), torch.tensor([5, 1, 12])
+    ms = multiscale_dtak(stream, starts, lengths, y, yl, 0.9, backend=backend, warp_weight=warp)
+    expect = np.array([[[ref_dtak(stream[s:s + ln], y[e, :yl[e]], 0.9, warp) for e in range(3)]
+                        for ln in lengths.tolist()] for s in starts.tolist()])
+    np.testing.assert_allclose(ms.numpy(), expect, rtol=0, atol=1e-12)
+    # warping now costs: a time-stretched copy scores below 1, an identical one still 1
+    assert dtak(x[0], x[0], 0.9, backend=backend, warp_weight=warp).item() == pytest.approx(1.0, abs=1e-12)
+    stretched = dtak(x[0], x[0].repeat_interleave(2, dim=0), 0.9, backend=backend, warp_weight=warp).item()
+    lx = int(xl[0])
+    assert stretched == pytest.approx((2 * lx + warp * lx) / (3 * lx), abs=1e-12)
+
+
+def test_warp_weight_numba_matches_torch_float32(gen):
+    stream = torch.randn(80, 4, generator=gen)
+    ex, el = _batch(gen, 9, 20, 4, lmin=3, dtype=torch.float32)  # more examples than one SIMD group
+    args = (stream, torch.arange(0, 50, 3), torch.tensor([8, 20, 30]), ex, el, 1.1)
+    a = multiscale_dtak(*args, backend="torch", warp_weight=0.3)
+    b = multiscale_dtak(*args, backend="numba", warp_weight=0.3)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -227,6 +257,7 @@ def test_gradcheck_torch_backend(gen):
     sigma = torch.tensor(0.9, dtype=torch.float64, requires_grad=True)
     xl, yl = torch.tensor([4, 2]), torch.tensor([3, 1])
     assert torch.autograd.gradcheck(lambda a, b, s: cdist_dtak(a, b, s, xl, yl), (x, y, sigma))
+    assert torch.autograd.gradcheck(lambda a, b, s: cdist_dtak(a, b, s, xl, yl, warp_weight=0.5), (x, y, sigma))
     stream = torch.randn(8, 2, generator=gen, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(
         lambda s: multiscale_dtak(s, torch.tensor([0, 3]), torch.tensor([2, 4]), y, yl, 0.9), (stream,))
@@ -286,6 +317,11 @@ def test_modules_call_the_functions(gen):
         DTAK(sigma=0.0)
     with pytest.raises(ValueError, match="backend"):
         MultiScaleDTAK(sigma=1.0, backend="cuda")
+    warped = MultiScaleDTAK(sigma=0.6, backend="torch", warp_weight=0.5)
+    torch.testing.assert_close(warped(*args), multiscale_dtak(*args, 0.6, backend="torch", warp_weight=0.5))
+    assert "warp_weight=0.5" in repr(warped) and DTAK(0.6, warp_weight=0.25).warp_weight == 0.25
+    with pytest.raises(ValueError, match="warp_weight"):
+        MultiScaleDTAK(sigma=1.0, warp_weight=1.5)
 
 
 @pytest.mark.parametrize("call, match", [
@@ -299,6 +335,9 @@ def test_modules_call_the_functions(gen):
     (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), float("nan")), "sigma"),
     (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), "1"), "sigma"),
     (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), 1.0, backend="gpu"), "backend"),
+    (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), 1.0, warp_weight=-0.1), r"warp_weight must lie in \[0, 1\]"),
+    (lambda: multiscale_dtak(torch.zeros(10, 2), torch.tensor([0]), torch.tensor([3]),
+                             torch.zeros(1, 3, 2), None, 1.0, warp_weight=float("nan")), "warp_weight"),
     (lambda: cdist_dtak(torch.zeros(2, 3, 1), torch.zeros(1, 2, 1), 1.0, x_lengths=torch.tensor([4, 1])),
      r"x_lengths must lie in \[1, 3\]"),
     (lambda: cdist_dtak(torch.zeros(2, 3, 1), torch.zeros(1, 2, 1), 1.0, y_lengths=torch.tensor([0])),

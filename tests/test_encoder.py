@@ -251,7 +251,7 @@ def test_attach_encoder_to_retriever(tmp_path: Path):
     s, l = sc.passed.nonzero(as_tuple=True)
     s, l = s[:3], l[:3]
     stream = torch.cat([red.frames.double(), red.frames[-1:].double().expand(int(sc.segmentation.lengths[-1]), -1)])
-    ref = _median(EncodedAligner(encoder, 0.5)(stream, sc.segmentation.starts[s], sc.segmentation.lengths,
+    ref = _median(EncodedAligner(encoder, 0.5, warp_weight=r.aligner_.warp_weight)(stream, sc.segmentation.starts[s], sc.segmentation.lengths,
                                                r.example_frames_, r.example_lengths_).double(), -1)
     assert torch.allclose(sc.score[s, l], ref[torch.arange(len(s)), l], atol=1e-12)
     spans = r.retrieve(threshold=-1.0)

@@ -214,7 +214,7 @@ def test_fit_state(fitted, corpus):
     assert r.example_frames_.shape[1] == int(r.example_lengths_.max())
     assert r.sigma_ > 0 and r.sigma_ != 1.0  # the median rule replaced the placeholder
     assert r.loo_scores_.shape == (8,) and ((r.loo_scores_ >= 0) & (r.loo_scores_ <= 1)).all()
-    assert r.default_threshold_ == pytest.approx(0.95 * float(torch.quantile(r.loo_scores_, 0.1)))
+    assert r.default_threshold_ == pytest.approx(r.default_factor * float(torch.quantile(r.loo_scores_, 0.1)))
     assert r.contrast_labels_ == ("shake",)  # hand gestures are another region
     assert 0.1 < r.kept_fraction() < 0.5
     assert r.score_session("synth_002") is r.score_session("synth_002")  # cached

@@ -144,8 +144,9 @@ def _reset(prev, soff):
 
 
 @njit(cache=True)
-def _sweep(krow, prev, cur, lyg, koff, soff):
-    """One DP row for every lane: prev -> cur (state rows), krow the row's compact kernel."""
+def _sweep(krow, prev, cur, lyg, koff, soff, warp):
+    """One DP row for every lane: prev -> cur (state rows), krow the row's compact kernel;
+    ``warp`` weighs the kernel on the vertical and horizontal steps (1: Zhou's DTAK)."""
     w = np.uint64(GROUP)
     for g in range(lyg.size):
         so, ko = np.uint64(soff[g]), np.uint64(koff[g])
@@ -153,16 +154,17 @@ def _sweep(krow, prev, cur, lyg, koff, soff):
         for t in range(np.uint64(lyg[g]) * w):
             f = so + t  # state index of the left neighbour (column j-1, same lane)
             k = krow[ko + t]
-            up = prev[f + w] + k
+            kw = k * warp  # warp has the kernel's dtype: float32 stays float32
+            up = prev[f + w] + kw
             dg = prev[f] + (k + k)  # not 2 * k: an int literal would promote float32 to float64
             a = up if up > dg else dg
-            lf = cur[f] + k
+            lf = cur[f] + kw
             cur[f + w] = a if a > lf else lf
 
 
 @njit(parallel=True, cache=True)
-def cdist_kernel(x, xl, yflat, ly, lyg, koff, soff, ns, ridx, gamma, consts, coefs, iproto, shift,
-                 bias, nchunk, out_lanes):
+def cdist_kernel(x, xl, yflat, ly, lyg, koff, soff, ns, ridx, gamma, warp, consts, coefs, iproto,
+                 shift, bias, nchunk, out_lanes):
     """tau for every (candidate, lane): x (N, Lx, D), xl (N,), out_lanes (N, E); the candidates
     are split into ``nchunk`` parallel chunks (each allocates its buffers once)."""
     n = x.shape[0]
@@ -180,7 +182,7 @@ def cdist_kernel(x, xl, yflat, ly, lyg, koff, soff, ns, ridx, gamma, consts, coe
             for i in range(xl[q]):
                 _kernel_row(x[q, i], yflat, gamma, consts, coefs, iproto, shift, bias, acc, bits,
                             krow)
-                _sweep(krow, prev, cur, lyg, koff, soff)
+                _sweep(krow, prev, cur, lyg, koff, soff, warp)
                 prev, cur = cur, prev
             for e in range(ly.size):
                 out_lanes[q, e] = prev[ridx[e]] / (xl[q] + ly[e])
@@ -198,7 +200,7 @@ def frame_kernel_rows(frames, yflat, gamma, consts, coefs, iproto, shift, bias, 
 
 
 @njit(parallel=True, cache=True)
-def multiscale_kernel(krows, pos, lengths, ly, lyg, koff, soff, ns, ridx, out_lanes):
+def multiscale_kernel(krows, pos, lengths, ly, lyg, koff, soff, ns, ridx, warp, out_lanes):
     """One prefix DP per start over shared kernel rows: start s reads rows pos[s] + i of
     krows (R, nf); out_lanes (S, L, E) gets tau at every row i with i + 1 == lengths[l]."""
     nl = lengths.size
@@ -209,7 +211,7 @@ def multiscale_kernel(krows, pos, lengths, ly, lyg, koff, soff, ns, ridx, out_la
         _reset(prev, soff)
         li = 0
         for i in range(nrows):
-            _sweep(krows[pos[s] + i], prev, cur, lyg, koff, soff)
+            _sweep(krows[pos[s] + i], prev, cur, lyg, koff, soff, warp)
             prev, cur = cur, prev
             while li < nl and lengths[li] == i + 1:
                 for e in range(ly.size):

@@ -261,6 +261,7 @@ class _OnDevice(nn.Module):
         super().__init__()
         self.inner, self.device = aligner, device
         self.sigma, self.backend = aligner.sigma, getattr(aligner, "backend", "auto")
+        self.warp_weight = getattr(aligner, "warp_weight", 1.0)
 
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
         return self.inner(*(t.to(self.device) for t in tensors)).cpu()

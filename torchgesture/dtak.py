@@ -8,11 +8,20 @@ paper's Eq. 1-2): with ``K[i, j] = exp(-||x_i - y_j||^2 / (2 sigma^2))``,
 - ``U[i, j] = max(U[i-1, j] + K, U[i-1, j-1] + 2 K, U[i, j-1] + K)``;
 - ``tau = U[lx-1, ly-1] / (lx + ly)``, in ``[0, 1]`` (1 for identical sequences).
 
+``warp_weight`` (``w``, default 1 = Zhou's) generalises the step weights to ``(w, 2, w)``:
+``U[i, j] = max(U[i-1, j] + w K, U[i-1, j-1] + 2 K, U[i, j-1] + w K)`` (first row and column
+likewise with ``w K``). With ``w = 1`` every monotone path has the same total weight ``lx + ly``,
+so warping is free; with ``w < 1`` a vertical or horizontal step earns less than half a diagonal
+one, so alignments that stretch time score lower (a time-stretched copy no longer scores 1, and
+sequences of different lengths score at most ``(2 min(lx, ly) + w |lx - ly|) / (lx + ly)``).
+``tau`` stays in ``[0, 1]`` for ``w`` in ``[0, 1]``. docs/dtak.md says why the retriever uses
+``w < 1``.
+
 Two backends compute the same numbers (to ~1e-6):
 
 - ``"torch"``: device-agnostic and differentiable. One row at a time for the whole batch, using
-  the row recurrence as a max-plus scan: with ``A[j] = max(U[i-1, j] + K, U[i-1, j-1] + 2 K)``
-  and ``C = cumsum_j K[i]``, ``U[i] = C + cummax(A - C)``.
+  the row recurrence as a max-plus scan: with ``A[j] = max(U[i-1, j] + w K, U[i-1, j-1] + 2 K)``
+  and ``C = cumsum_j w K[i]``, ``U[i] = C + cummax(A - C)``.
 - ``"numba"``: a compiled CPU kernel (:mod:`torchgesture._dtak_numba`) that vectorises across
   examples and runs candidates / starts in parallel on ``torch.get_num_threads()`` threads.
 
@@ -128,6 +137,13 @@ def _check_lengths(name: str, lengths, n: int, lmax: int, device) -> torch.Tenso
     return lengths.to(device=device, dtype=torch.long)
 
 
+def _check_warp(warp_weight) -> float:
+    w = float(warp_weight)
+    if not 0.0 <= w <= 1.0:
+        raise ValueError(f"warp_weight must lie in [0, 1] (1 = Zhou's DTAK), got {warp_weight}")
+    return w
+
+
 def _check_backend(backend) -> str:
     if backend not in ("auto", "torch", "numba"):
         raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {backend!r}")
@@ -221,15 +237,16 @@ def _initial_row(shape, ly: int, like: torch.Tensor) -> torch.Tensor:
     return prev
 
 
-def _step(prev: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+def _step(prev: torch.Tensor, k: torch.Tensor, warp: float) -> torch.Tensor:
     """One DP row for a batch: prev ``(..., Ly + 1)`` (previous row, virtual column first),
     k ``(..., Ly)`` this row's frame kernel -> this row ``(..., Ly)``.
 
-    ``U[j] = max(A[j], U[j-1] + K[j])`` unrolls to ``max_m<=j (A[m] + K[m+1] + ... + K[j])``,
-    i.e. ``C + cummax(A - C)`` with ``C = cumsum K``: a scan instead of a loop over columns.
+    ``U[j] = max(A[j], U[j-1] + w K[j])`` unrolls to ``max_m<=j (A[m] + w K[m+1] + ... + w K[j])``,
+    i.e. ``C + cummax(A - C)`` with ``C = cumsum w K``: a scan instead of a loop over columns.
     """
-    a = torch.maximum(prev[..., 1:] + k, prev[..., :-1] + 2 * k)
-    c = k.cumsum(-1)
+    kw = k if warp == 1.0 else warp * k
+    a = torch.maximum(prev[..., 1:] + kw, prev[..., :-1] + 2 * k)
+    c = kw.cumsum(-1)
     return c + torch.cummax(a - c, dim=-1).values
 
 
@@ -243,7 +260,7 @@ def _read(u: torch.Tensor, yl: torch.Tensor, rows: int) -> torch.Tensor:
     return u.gather(-1, idx).squeeze(-1) / (rows + yl).to(u.dtype)
 
 
-def _cdist_torch(x, xl, y, yl, gamma) -> torch.Tensor:
+def _cdist_torch(x, xl, y, yl, gamma, warp) -> torch.Tensor:
     n, _, d = x.shape
     m, ly, _ = y.shape
     # Sorting by length puts similar candidates in one chunk, so few rows are wasted.
@@ -258,7 +275,7 @@ def _cdist_torch(x, xl, y, yl, gamma) -> torch.Tensor:
         res = x.new_zeros(len(idx), m)
         prev = _initial_row((len(idx), m), ly, x)
         for i in range(stops[-1]):
-            u = _step(prev, _gauss(xc[:, i], yflat, gamma).view(-1, m, ly))
+            u = _step(prev, _gauss(xc[:, i], yflat, gamma).view(-1, m, ly), warp)
             if i + 1 in stops:
                 res = torch.where((lc == i + 1)[:, None], _read(u, yl, i + 1), res)
             prev = _next_prev(u)
@@ -266,7 +283,7 @@ def _cdist_torch(x, xl, y, yl, gamma) -> torch.Tensor:
     return torch.cat(outs)[torch.argsort(order)]
 
 
-def _multiscale_torch(stream, frames, pos, lengths, ex, el, gamma) -> torch.Tensor:
+def _multiscale_torch(stream, frames, pos, lengths, ex, el, gamma, warp) -> torch.Tensor:
     """One chunk of starts: rows ``frames`` (R,) of the stream are the only kernel rows needed;
     start k uses rows pos[k] + i. Returns (S_c, L, E)."""
     e_all, ly, d = ex.shape
@@ -278,7 +295,7 @@ def _multiscale_torch(stream, frames, pos, lengths, ex, el, gamma) -> torch.Tens
     out = [None] * lengths.numel()
     prev = _initial_row((pos.numel(), e_all), ly, stream)
     for i in range(max(want)):
-        u = _step(prev, kern[pos + i])
+        u = _step(prev, kern[pos + i], warp)
         for li in want.get(i + 1, ()):
             out[li] = _read(u, el, i + 1)
         prev = _next_prev(u)
@@ -288,7 +305,7 @@ def _multiscale_torch(stream, frames, pos, lengths, ex, el, gamma) -> torch.Tens
 # --------------------------------------------------------------------------- numba backend
 
 
-def _cdist_numba(x, xl, y, yl, gamma) -> torch.Tensor:
+def _cdist_numba(x, xl, y, yl, gamma, warp) -> torch.Tensor:
     nb = _nb()
     xn = x.detach().contiguous().numpy()
     dtype = xn.dtype
@@ -297,7 +314,8 @@ def _cdist_numba(x, xl, y, yl, gamma) -> torch.Tensor:
     threads = _numba_threads(int(xl.sum()) * yflat.shape[1])
     out_l = np.empty((x.shape[0], y.shape[0]), dtype=dtype)
     nb.cdist_kernel(xn, xl.numpy().astype(np.int64), yflat, lay.ly, lay.lyg, lay.koff, lay.soff,
-                    lay.ns, lay.ridx, dtype.type(gamma), *nb.exp_constants(dtype), threads * 8, out_l)
+                    lay.ns, lay.ridx, dtype.type(gamma), dtype.type(warp), *nb.exp_constants(dtype), threads * 8,
+                    out_l)
     out = np.empty_like(out_l)
     out[:, lay.perm] = out_l
     return torch.from_numpy(out)
@@ -308,7 +326,7 @@ def _cdist_numba(x, xl, y, yl, gamma) -> torch.Tensor:
 
 def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
                x_lengths: torch.Tensor | None = None, y_lengths: torch.Tensor | None = None,
-               backend: Backend = "auto") -> torch.Tensor:
+               backend: Backend = "auto", warp_weight: float = 1.0) -> torch.Tensor:
     """DTAK between every sequence of ``x`` and every sequence of ``y`` (padded batches).
 
     Args:
@@ -318,6 +336,8 @@ def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
         x_lengths: ``(N,)`` integer lengths in ``[1, Lx]``; None = all ``Lx``.
         y_lengths: ``(M,)`` integer lengths in ``[1, Ly]``; None = all ``Ly``.
         backend: ``"auto"``, ``"torch"`` or ``"numba"`` (see the module docstring).
+        warp_weight: weight ``w`` in ``[0, 1]`` of the kernel on vertical and horizontal steps
+            (1: Zhou's DTAK; see the module docstring).
 
     Returns:
         ``(N, M)`` tau in ``[0, 1]``, in the input dtype, on the input device.
@@ -332,33 +352,37 @@ def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
     _check_seq("y", y, 3, "(M, Ly, D)")
     _check_pair("x", x, "y", y)
     sigma = _check_sigma(sigma)
+    warp = _check_warp(warp_weight)
     xl = _check_lengths("x_lengths", x_lengths, x.shape[0], x.shape[1], x.device)
     yl = _check_lengths("y_lengths", y_lengths, y.shape[0], y.shape[1], x.device)
     if x.shape[0] == 0 or y.shape[0] == 0:
         return x.new_zeros(x.shape[0], y.shape[0])
     if _use_numba(backend, (x, y), sigma):
-        return _cdist_numba(x, xl, y, yl, _gamma(float(sigma)))
+        return _cdist_numba(x, xl, y, yl, _gamma(float(sigma)), warp)
     # Zero the padding so that non-finite padding cannot leak NaN into gradients.
     x = torch.where(torch.arange(x.shape[1], device=x.device)[None, :, None] < xl[:, None, None], x, 0)
     y = torch.where(torch.arange(y.shape[1], device=y.device)[None, :, None] < yl[:, None, None], y, 0)
-    return _cdist_torch(x, xl, y, yl, _gamma(sigma))
+    return _cdist_torch(x, xl, y, yl, _gamma(sigma), warp)
 
 
 def dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
-         backend: Backend = "auto") -> torch.Tensor:
+         backend: Backend = "auto", warp_weight: float = 1.0) -> torch.Tensor:
     """DTAK of two sequences: ``x`` ``(Lx, D)``, ``y`` ``(Ly, D)`` -> 0-dim tau in ``[0, 1]``.
 
-    Warping is free: a time-stretched copy scores 1.
+    With the default ``warp_weight=1`` warping is free: a time-stretched copy scores 1; with
+    ``warp_weight < 1`` it scores less (see the module docstring).
 
     >>> x = torch.tensor([[0.0], [1.0], [1.0]])
     >>> dtak(x, torch.tensor([[0.0], [1.0]]), sigma=1.0)
     tensor(1.)
     >>> dtak(x, torch.tensor([[0.0], [2.0]]), sigma=1.0)
     tensor(0.7639)
+    >>> dtak(x, torch.tensor([[0.0], [1.0]]), sigma=1.0, warp_weight=0.5)  # (2 + 2 + 0.5) / 5
+    tensor(0.9000)
     """
     _check_seq("x", x, 2, "(Lx, D)")
     _check_seq("y", y, 2, "(Ly, D)")
-    return cdist_dtak(x[None], y[None], sigma, backend=backend)[0, 0]
+    return cdist_dtak(x[None], y[None], sigma, backend=backend, warp_weight=warp_weight)[0, 0]
 
 
 def _plan(starts_sorted: np.ndarray, lmax: int, max_rows: int, max_starts: int):
@@ -383,7 +407,8 @@ def _plan(starts_sorted: np.ndarray, lmax: int, max_rows: int, max_starts: int):
 
 def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor,
                     examples: torch.Tensor, example_lengths: torch.Tensor | None,
-                    sigma: float | torch.Tensor, backend: Backend = "auto") -> torch.Tensor:
+                    sigma: float | torch.Tensor, backend: Backend = "auto",
+                    warp_weight: float = 1.0) -> torch.Tensor:
     """DTAK of every multi-scale segment of a stream against every example.
 
     ``out[s, l, e] = dtak(stream[starts[s] : starts[s] + lengths[l]], examples[e, :example_lengths[e]])``.
@@ -400,6 +425,8 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
         example_lengths: ``(E,)`` integer lengths in ``[1, Ly]``; None = all ``Ly``.
         sigma: Gaussian frame-kernel width (> 0).
         backend: ``"auto"``, ``"torch"`` or ``"numba"``.
+        warp_weight: weight in ``[0, 1]`` of the kernel on vertical and horizontal steps (1:
+            Zhou's DTAK; see the module docstring).
 
     Returns:
         ``(S, L, E)`` tau in the stream's dtype and device.
@@ -417,6 +444,7 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
     _check_seq("examples", examples, 3, "(E, Ly, D)")
     _check_pair("stream", stream, "examples", examples)
     sigma = _check_sigma(sigma)
+    warp = _check_warp(warp_weight)
     _check_index("starts", starts, "(S,)")
     _check_index("lengths", lengths, "(L,)")
     el = _check_lengths("example_lengths", example_lengths, examples.shape[0], examples.shape[1],
@@ -468,7 +496,7 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
             nb.frame_kernel_rows(stream_np[frames], yflat, gamma, *consts, krows)
             res_l = np.empty((k1 - k0, l_all, e_all), dtype=dtype)
             nb.multiscale_kernel(krows, pos.astype(np.int64), lsorted, lay.ly, lay.lyg, lay.koff,
-                                 lay.soff, lay.ns, lay.ridx, res_l)
+                                 lay.soff, lay.ns, lay.ridx, dtype.type(warp), res_l)
             # back to the caller's order of starts, lengths and examples (numpy: one thread, no
             # torch ops to wake the pool for)
             out[np.ix_(sorder[k0:k1], lorder, lay.perm)] = res_l
@@ -476,7 +504,7 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
             dev = stream.device
             chunks.append(_multiscale_torch(stream, torch.from_numpy(frames).to(dev),
                                             torch.from_numpy(pos).to(dev), torch.from_numpy(lsorted),
-                                            ex, el, gamma))
+                                            ex, el, gamma, warp))
     if use_nb:
         return torch.from_numpy(out)
     inv_s = torch.from_numpy(np.argsort(sorder)).to(stream.device)
@@ -556,17 +584,19 @@ class DTAK(nn.Module):
     torch.Size([2, 1])
     """
 
-    def __init__(self, sigma: float, backend: Backend = "auto"):
+    def __init__(self, sigma: float, backend: Backend = "auto", warp_weight: float = 1.0):
         super().__init__()
         self.sigma = _check_sigma(sigma)
         self.backend = _check_backend(backend)
+        self.warp_weight = _check_warp(warp_weight)
 
     def forward(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
                 y_lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return cdist_dtak(x, y, self.sigma, x_lengths, y_lengths, backend=self.backend)
+        return cdist_dtak(x, y, self.sigma, x_lengths, y_lengths, backend=self.backend,
+                          warp_weight=self.warp_weight)
 
     def extra_repr(self) -> str:
-        return f"sigma={self.sigma}, backend={self.backend!r}"
+        return f"sigma={self.sigma}, backend={self.backend!r}, warp_weight={self.warp_weight}"
 
 
 class MultiScaleDTAK(nn.Module):
@@ -578,15 +608,16 @@ class MultiScaleDTAK(nn.Module):
     torch.Size([4, 2, 2])
     """
 
-    def __init__(self, sigma: float, backend: Backend = "auto"):
+    def __init__(self, sigma: float, backend: Backend = "auto", warp_weight: float = 1.0):
         super().__init__()
         self.sigma = _check_sigma(sigma)
         self.backend = _check_backend(backend)
+        self.warp_weight = _check_warp(warp_weight)
 
     def forward(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor,
                 examples: torch.Tensor, example_lengths: torch.Tensor | None = None) -> torch.Tensor:
         return multiscale_dtak(stream, starts, lengths, examples, example_lengths, self.sigma,
-                               backend=self.backend)
+                               backend=self.backend, warp_weight=self.warp_weight)
 
     def extra_repr(self) -> str:
-        return f"sigma={self.sigma}, backend={self.backend!r}"
+        return f"sigma={self.sigma}, backend={self.backend!r}, warp_weight={self.warp_weight}"

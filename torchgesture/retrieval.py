@@ -62,6 +62,10 @@ PAPER_SIGMA = 0.1
 #: The default kernel-width rule: the median distance between the target's example frames
 #: (:func:`~torchgesture.dtak.adaptive_sigma`); it beat the paper's 0.1 on synthetic and real data.
 DEFAULT_SIGMA_RULE = "median"
+#: The DTAK weight of the warping (vertical, horizontal) steps: 0, only matched frame pairs earn
+#: similarity; 1 is Zhou's DTAK, where warping is free (:mod:`torchgesture.dtak`). 0 measured
+#: best on the real (Bandai-Namco) and synthetic corpora, see ``docs/dtak.md``.
+DEFAULT_WARP_WEIGHT = 0.0
 #: The rules :func:`~torchgesture.dtak.adaptive_sigma` knows.
 SIGMA_RULES = ("median", "zhou", "mean", "nn")
 
@@ -364,18 +368,20 @@ def loo_scores(examples: torch.Tensor, example_lengths: torch.Tensor, aligner: n
     from .dtak import cdist_dtak
 
     sim = cdist_dtak(examples, examples, aligner.sigma, example_lengths, example_lengths,
-                     backend=getattr(aligner, "backend", "auto")).double()
+                     backend=getattr(aligner, "backend", "auto"),
+                     warp_weight=getattr(aligner, "warp_weight", 1.0)).double()
     off = sim[~torch.eye(E, dtype=torch.bool)].reshape(E, E - 1)
     return _median(off, -1)
 
 
-def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float = 0.95) -> float:
+def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float = 0.9) -> float:
     """A threshold from the examples alone: ``factor`` × the ``quantile`` quantile of their
     leave-one-out scores (:func:`loo_scores`).
 
     A found instance scores a little below the examples among themselves (its segment is cut on
-    the start/length grid), hence the factor; 0.1 and 0.95 measured best of the rules tried on
-    the synthetic and the Bandai-Namco corpora (``docs/retrieval.md``).
+    the start/length grid, and with the default warp weight 0 every frame it misses costs), hence
+    the factor; 0.1 and 0.9 measured best of the rules tried on the synthetic and the Bandai-Namco
+    corpora (``docs/retrieval.md``).
 
     >>> examples_threshold(torch.tensor([0.5, 0.6, 0.7, 0.8]), quantile=0.0, factor=1.0)
     0.5
@@ -470,13 +476,13 @@ class GestureRetriever(nn.Module):
         >>> _ = write_bvh(d / "s1.bvh", {"head": head}, 30.0)
         >>> r = GestureRetriever.default().fit(d, [Span(2, 3, "nod", "s1"), Span(12, 13, "nod", "s1")], "nod", "head")
         >>> [(round(s.start, 1), round(s.end, 1)) for s in r.retrieve()]
-        [(1.8, 3.0), (12.0, 13.0), (21.9, 23.0)]
+        [(2.0, 3.0), (12.0, 13.0), (21.9, 23.0)]
     """
 
     def __init__(self, reducer: TemporalReducer, segmenter: MultiScaleSegmenter, prefilter, aligner: nn.Module,
                  normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = False,
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
-                 default_factor: float = 0.95, sigma_rule: str | None = None, sigma_factor: float = 1.0,
+                 default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
                  detrend_s: float | None = None):
         super().__init__()
         self.reducer = reducer
@@ -507,12 +513,14 @@ class GestureRetriever(nn.Module):
 
     @classmethod
     def default(cls, sigma: float | str = DEFAULT_SIGMA_RULE, n_codes: int = 32, max_gap: int = 5, start_step: int = 5,
-                n_scales: int = 30, nu: float = 0.05, target_accuracy: float = 0.85, **options) -> "GestureRetriever":
+                n_scales: int = 30, nu: float = 0.05, target_accuracy: float = 0.85,
+                warp_weight: float = DEFAULT_WARP_WEIGHT, **options) -> "GestureRetriever":
         """The paper's settings: 32 codewords, gaps of 5, starts every 5 frames, 31 lengths,
         85 % prefilter accuracy. ``sigma`` is a fixed kernel width on z-normalised angles (the
         paper's 0.1) or the name of an :func:`~torchgesture.dtak.adaptive_sigma` rule (default
-        ``"median"``, which measured best, see ``docs/retrieval.md``). ``options`` go to the
-        constructor.
+        ``"median"``, which measured best, see ``docs/retrieval.md``). ``warp_weight`` weighs
+        DTAK's warping steps (:data:`DEFAULT_WARP_WEIGHT` = 0: only matched frame pairs count;
+        1: Zhou's DTAK, where warping is free). ``options`` go to the constructor.
 
         >>> GestureRetriever.default(sigma=0.1).aligner.sigma, GestureRetriever.default().sigma_rule
         (0.1, 'median')
@@ -527,7 +535,7 @@ class GestureRetriever(nn.Module):
         return cls(TemporalReducer(n_codes=n_codes, max_gap=max_gap),
                    MultiScaleSegmenter(start_step=start_step, n_scales=n_scales),
                    OneClassPrefilter(nu=nu, target_accuracy=target_accuracy),
-                   MultiScaleDTAK(sigma=sigma), **options)
+                   MultiScaleDTAK(sigma=sigma, warp_weight=warp_weight), **options)
 
     # ------------------------------------------------------------------ data
 

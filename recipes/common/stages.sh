@@ -86,7 +86,7 @@ fi
 retrieval_opts=(--region "$region" --examples "$corpus/examples.csv" --codes "$reduce_codes"
                 --max-gap "$reduce_max_gap" --start-step "$segment_start_step" --scales "$segment_scales"
                 --nu "$prefilter_nu" --target-accuracy "$prefilter_target_accuracy" --sigma "$retrieval_sigma"
-                --contrast "$retrieval_contrast" --detrend "${reduce_detrend:-none}")
+                --contrast "$retrieval_contrast" --warp-weight "$retrieval_warp_weight" --detrend "${reduce_detrend:-none}")
 
 # ---------------------------------------------------------------------------- helpers
 # record (and print) what the running stage wrote
@@ -132,7 +132,7 @@ synthesis_session() {
   echo "$pick"
 }
 
-# `torchgesture retrieve` has options for sigma, contrast and detrending; the other retrieval
+# `torchgesture retrieve` has options for sigma, the warp weight, contrast and detrending; the other retrieval
 # settings are its fixed defaults (the paper's), which stages 1-3 must then use as well
 check_retrieve_settings() {
   local bad=() key want
@@ -152,7 +152,8 @@ check_retrieve_settings() {
 # JSON), in the array retrieve_cmd
 retrieve_command() {
   retrieve_cmd=(torchgesture retrieve "$corpus" --examples "$corpus/examples.csv" --gesture "$1" --region "$region"
-                --threshold "$(json_threshold "$3")" --sigma "$retrieval_sigma" --quiet --out "$2")
+                --threshold "$(json_threshold "$3")" --sigma "$retrieval_sigma" --warp-weight "$retrieval_warp_weight"
+                --quiet --out "$2")
   if [ "$retrieval_contrast" = true ]; then retrieve_cmd+=(--contrast); else retrieve_cmd+=(--no-contrast); fi
   if [ "${reduce_detrend:-none}" != none ]; then retrieve_cmd+=(--detrend "$reduce_detrend"); fi
 }

@@ -101,6 +101,7 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target-accuracy", type=float, default=0.85)
     p.add_argument("--sigma", type=_sigma, default="median", help="a width, or a rule: median, zhou, mean, nn")
     p.add_argument("--contrast", choices=("true", "false"), default="false")
+    p.add_argument("--warp-weight", type=float, default=0.0, help="DTAK weight of the warping steps, 0..1")
     p.add_argument("--detrend", type=_detrend, default=None, help="seconds of moving average removed first")
 
 
@@ -112,7 +113,7 @@ def retriever(args):
     return GestureRetriever.default(sigma=args.sigma, n_codes=args.codes, max_gap=args.max_gap,
                                     start_step=args.start_step, n_scales=args.scales, nu=args.nu,
                                     target_accuracy=args.target_accuracy, contrast=args.contrast == "true",
-                                    detrend_s=args.detrend)
+                                    warp_weight=args.warp_weight, detrend_s=args.detrend)
 
 
 def fitted(args, gesture: str):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive", "non_negative", "positive_int", "count", "level", "fraction"]
+__all__ = ["positive", "non_negative", "positive_int", "count", "level", "fraction", "unit"]
 
 
 def _number(text: str) -> float:
@@ -69,6 +69,18 @@ def level(text: str) -> float:
     value = positive(text)
     if value >= 1:
         raise argparse.ArgumentTypeError(f"expected a level in (0, 1), got {text!r}")
+    return value
+
+
+def unit(text: str) -> float:
+    """A number in [0, 1], e.g. a weight.
+
+    >>> unit("1")
+    1.0
+    """
+    value = non_negative(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
     return value
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._args import count, positive_int
+from ._args import count, positive_int, unit
 
 NAME = "few-examples"
 HELP = "retrieval P/R/F against the number of examples (random subsets of the examples)"
@@ -56,6 +56,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=count, default=0, help="seed of the draws (default 0)")
     parser.add_argument("--sigma", default=None, metavar="SIGMA|RULE",
                         help="DTAK kernel width or rule, as for `torchgesture retrieve` (default: median)")
+    parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
+                        help="DTAK weight of the warping steps, as for `torchgesture retrieve` (default 0)")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
                         help="reject segments closer to another gesture's examples (default: off)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
@@ -81,6 +83,8 @@ def run(args) -> int:
         raise FormatError("--gesture", f"expected LABEL[,LABEL...], got {args.gesture!r}")
     search = [s.strip() for s in args.sessions.split(",") if s.strip()] if args.sessions else None
     options = {} if args.contrast is None else {"contrast": args.contrast}
+    if args.warp_weight is not None:
+        options["warp_weight"] = args.warp_weight
     factory = functools.partial(GestureRetriever.default, sigma=_sigma(args.sigma), **options)
     try:
         study = few_example_study(corpus, args.examples, labels, args.region, sizes=args.sizes, draws=args.draws,

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 
+from ._args import unit
+
 NAME = "retrieve"
 #: --strategy values (torchgesture.distributed_retrieval.STRATEGIES, without importing Lightning here)
 STRATEGIES = ("auto", "ddp", "ddp_spawn")
@@ -42,6 +44,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--sigma", default=None, metavar="SIGMA|RULE",
                         help="DTAK kernel width on z-normalised angles (the paper: 0.1), or a rule computing it "
                              "from the examples: median (default), zhou, mean, nn")
+    parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
+                        help="DTAK weight of the warping steps in [0, 1]: 1 = Zhou's DTAK (warping is free), "
+                             "default 0 (only matched frame pairs count; measured best, docs/dtak.md)")
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
@@ -111,6 +116,8 @@ def run(args) -> int:
             raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
                               f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
     options = {"threshold": args.threshold, "detrend_s": args.detrend}
+    if args.warp_weight is not None:
+        options["warp_weight"] = args.warp_weight
     if args.contrast is not None:
         options["contrast"] = args.contrast
     if args.detrend is not None and not args.detrend > 0:
@@ -160,12 +167,12 @@ def run(args) -> int:
     if args.summary:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
-                   "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
+                   "warp_weight": float(getattr(retriever.aligner_, "warp_weight", 1.0)), "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
-          f"contrast {'on' if contrast else 'off'}; "
+          f"warp weight {getattr(retriever.aligner_, 'warp_weight', 1.0):g}; contrast {'on' if contrast else 'off'}; "
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0

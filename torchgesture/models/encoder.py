@@ -459,13 +459,17 @@ class EncodedAligner(nn.Module):
     torch.Size([4, 2, 2])
     """
 
-    def __init__(self, encoder: FrameEncoder, sigma: float = DEFAULT_SIGMA, backend: str = "auto"):
+    def __init__(self, encoder: FrameEncoder, sigma: float = DEFAULT_SIGMA, backend: str = "auto",
+                 warp_weight: float = 1.0):
         super().__init__()
         if not isinstance(encoder, FrameEncoder):
             raise ValueError(f"encoder must be a FrameEncoder, got {type(encoder).__name__}")
         if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+        if not 0.0 <= warp_weight <= 1.0:
+            raise ValueError(f"warp_weight must lie in [0, 1], got {warp_weight!r}")
         self.encoder, self.sigma, self.backend = encoder.eval(), float(sigma), backend
+        self.warp_weight = float(warp_weight)
 
     @torch.no_grad()
     def encode(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
@@ -475,16 +479,16 @@ class EncodedAligner(nn.Module):
     def forward(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor, examples: torch.Tensor,
                 example_lengths: torch.Tensor | None = None) -> torch.Tensor:
         return multiscale_dtak(self.encode(stream), starts, lengths, self.encode(examples, example_lengths),
-                               example_lengths, self.sigma, backend=self.backend)
+                               example_lengths, self.sigma, backend=self.backend, warp_weight=self.warp_weight)
 
     def pairwise(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
                  y_lengths: torch.Tensor | None = None) -> torch.Tensor:
         """:func:`~torchgesture.dtak.cdist_dtak` of encoded padded batches → ``(N, M)``."""
         return cdist_dtak(self.encode(x, x_lengths), self.encode(y, y_lengths), self.sigma, x_lengths, y_lengths,
-                          backend=self.backend)
+                          backend=self.backend, warp_weight=self.warp_weight)
 
     def extra_repr(self) -> str:
-        return f"sigma={self.sigma:g}, backend={self.backend!r}"
+        return f"sigma={self.sigma:g}, backend={self.backend!r}, warp_weight={self.warp_weight:g}"
 
 
 def attach_encoder(retriever, encoder: FrameEncoder, sigma: float | str = DEFAULT_SIGMA, backend: str = "auto"):
@@ -507,11 +511,12 @@ def attach_encoder(retriever, encoder: FrameEncoder, sigma: float | str = DEFAUL
     """
     if not hasattr(retriever, "example_frames_"):
         raise RuntimeError("attach_encoder needs a fitted GestureRetriever; call fit(...) first")
-    aligner = EncodedAligner(encoder, DEFAULT_SIGMA, backend)
+    warp = getattr(retriever.aligner_, "warp_weight", 1.0)  # the step weights stay the retriever's
+    aligner = EncodedAligner(encoder, DEFAULT_SIGMA, backend, warp)
     encoded = aligner.encode(retriever.example_frames_, retriever.example_lengths_)
     if isinstance(sigma, str):
         sigma = adaptive_sigma(encoded, retriever.example_lengths_, rule=sigma, factor=retriever.sigma_factor)
-    aligner = EncodedAligner(encoder, sigma, backend)
+    aligner = EncodedAligner(encoder, sigma, backend, warp)
     retriever.aligner_ = aligner
     retriever.sigma_ = aligner.sigma
     # retrieval.loo_scores takes sigma and backend from the aligner and DTAK's frames as given
