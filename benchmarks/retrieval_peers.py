@@ -8,9 +8,8 @@ with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`
 **End to end** (the headline: each method as a user would run it):
 
 - ``tg``: ``GestureRetriever.default()`` (LBG-VQ reduction, multi-scale segments, one-class
-  prefilter, median DTAK, σ = median rule, suppression), contrast off (the default);
-  ``tg+contrast``: the same with ``contrast=True`` (a segment closer to another gesture's examples
-  is dropped);
+  prefilter, median DTAK with warp weight 0, σ = median rule, contrast: a segment closer to another
+  gesture's examples is dropped, suppression); ``tg no contrast``: the same with ``contrast=False``;
 - ``MASS`` (STUMPY): on the corpus-z-normalised, unreduced stream at its own frame rate, each
   example ``(m_e, D)`` at its own length; ``stumpy.mass`` gives the z-normalised Euclidean distance
   profile of each dimension, combined as ``sqrt(mean_d d_d² / m_e)`` (the all-dimensions profile,
@@ -26,7 +25,7 @@ with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`
   the ends as for MASS; a kept end's start is the median over examples of the start of its best
   warping path (``matching_function_startpoint``); score = −distance.
 
-**Ablation** (kernel only, "given torchgesture's segments and prefilter"): MASS and DTW score
+**Ablation** (kernel only, "given torchgesture's segments and prefilter", against ``tg no contrast``): MASS and DTW score
 torchgesture's own reduced streams, multi-scale segments and prefilter survivors
 (``SessionScores.passed``), and their ``(S, L)`` matrix goes through torchgesture's suppression
 (:func:`~torchgesture.retrieval.candidate_spans`); only the kernel differs:
@@ -38,7 +37,7 @@ torchgesture's own reduced streams, multi-scale segments and prefilter survivors
     python benchmarks/retrieval_peers.py --quick     # 1 Bandai target + 1 synthetic gesture, no files written
     python benchmarks/retrieval_peers.py             # 6 Bandai targets + 5 synthetic gestures → docs/results-peers.md
 
-Also measured: retriever variants (:data:`TG_VARIANTS`: wider kernels, frame velocities appended)
+Also measured: retriever variants (:data:`TG_VARIANTS`: Zhou's step weights, wider kernels, frame velocities appended)
 and the peers at other exclusion zones (:func:`exclusion_sweep`). The full run writes
 ``docs/results-peers.md`` and the ``peers`` section of ``docs/results.md`` and keeps its rows in
 ``--work``; ``--from-cache`` rewrites both from them without scoring.
@@ -77,13 +76,15 @@ from torchgesture.retrieval import (
 BANDAI_TARGETS = ["wave_both", "wave_left", "wave_right", "bye", "byebye", "guide"]
 SYNTH_TARGETS = [("nod", "head"), ("shake", "head"), ("so_what", "hands"), ("to_fro", "hands"), ("regress", "hands")]
 #: the end-to-end methods and the kernel-only ablation (``tg`` is shared)
-E2E = ("tg", "tg+contrast", "MASS", "sDTW")
-ABLATION = ("tg", "MASS-seg", "DTW-seg")
+E2E = ("tg", "tg no contrast", "MASS", "sDTW")
+ABLATION = ("tg no contrast", "MASS-seg", "DTW-seg")
 #: exclusion zone of the peers' suppression, as a fraction of the median example length
 EXCLUSION = 0.5
 #: retriever variants tried to widen the margin (issue step 3), tg's other options at their defaults
-TG_VARIANTS = {"σ×2": {"sigma_factor": 2.0}, "σ×4": {"sigma_factor": 4.0}, "σ×8": {"sigma_factor": 8.0},
-               "+velocity": {"velocity": True},
+TG_VARIANTS = {# Zhou's step weights (free warping): alone, and the defaults before warp weight 0 (no contrast)
+               "w=1": {"warp_weight": 1.0}, "w=1 no contrast": {"warp_weight": 1.0, "contrast": False},
+               "w=0.5": {"warp_weight": 0.5},
+               "σ×2": {"sigma_factor": 2.0}, "σ×4": {"sigma_factor": 4.0}, "+velocity": {"velocity": True},
                # the kernel widths the issue names: the paper's 0.1 and Zhou's adaptive rule
                "σ=0.1": {"sigma": 0.1}, "σ=zhou": {"sigma": "zhou"}}
 
@@ -264,7 +265,7 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         row["time"][method] = seconds
         row["n_candidates"][method] = sum(len(cands[n]) for n in names)
 
-    for method, contrast in (("tg", False), ("tg+contrast", True)):
+    for method, contrast in (("tg", True), ("tg no contrast", False)):
         t0 = time.perf_counter()
         r = _retriever(tg_options).fit(corpus, corpus / "examples.csv", label, region)
         scores = {n: r.score_session(n, contrast=contrast) for n in names}
@@ -288,8 +289,8 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
     for method, options in TG_VARIANTS.items():
         t0 = time.perf_counter()
         r = _retriever({**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label, region)
-        scores = {n: r.score_session(n, contrast=False) for n in names}
-        cands = {n: candidate_spans(scores[n], contrast=False) for n in names}
+        scores = {n: r.score_session(n) for n in names}
+        cands = {n: candidate_spans(scores[n], contrast=r.contrast) for n in names}
         record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
 
     row["peer_inputs"] = (streams, durations, examples)  # for the exclusion-zone sweep (popped by main)
@@ -340,21 +341,21 @@ def _mean(rows, m):
 
 
 def table(corpus: str, rows: list[dict], methods: tuple[str, ...], peers: tuple[str, ...]) -> str:
-    """One markdown table: F per method, tg's margin over the best peer, tune CV F, seconds."""
+    """One markdown table: F per method, the first method's margin over the best peer, tune CV F, seconds."""
     head = " | ".join(f"F {m}" for m in methods)
-    out = [(f"| corpus | gesture | search truth | {head} | margin tg − best peer | tune CV F "
+    out = [(f"| corpus | gesture | search truth | {head} | margin {methods[0]} − best peer | tune CV F "
             f"{' / '.join(methods)} | seconds {' / '.join(methods)} |"),
            "|---|---|---|" + "---|" * len(methods) + "---|---|---|"]
     for r in rows:
         p = r["prf"]
         cells = " | ".join(f"{p[m].f:.2f} ({p[m].precision:.2f} / {p[m].recall:.2f})" for m in methods)
-        margin = p["tg"].f - max(p[m].f for m in peers)
+        margin = p[methods[0]].f - max(p[m].f for m in peers)
         out.append(f"| {corpus} | {r['label']} | {r['n_truth']} | {cells} | {margin:+.2f} "
                    f"| {' / '.join(_fmt(r['tune'][m].f, 2) for m in methods)} "
                    f"| {' / '.join(_fmt(r['time'][m], 0) for m in methods)} |")
     if rows:
         mean = {m: _mean(rows, m) for m in methods}
-        margin = mean["tg"] - max(mean[m] for m in peers)
+        margin = mean[methods[0]] - max(mean[m] for m in peers)
         tune = " / ".join(f"{np.mean([r['tune'][m].f for r in rows]):.2f}" for m in methods)
         out.append(f"| {corpus} | **mean** | {sum(r['n_truth'] for r in rows)} | "
                    + " | ".join(f"**{mean[m]:.3f}**" for m in methods)
@@ -383,7 +384,8 @@ def verdict(bandai: list[dict]) -> tuple[bool, str]:
     margin = mean["tg"] - max(mean["MASS"], mean["sDTW"])
     met = margin >= 0.1
     return met, (f"**{'Met' if met else 'Not met'}.** On the {len(bandai)} Bandai-Namco targets the mean search F is "
-                 f"{mean['tg']:.3f} for torchgesture (default, no contrast; {mean['tg+contrast']:.3f} with contrast) "
+                 f"{mean['tg']:.3f} for torchgesture (default: warp weight 0, contrast; {mean['tg no contrast']:.3f} "
+                 f"without contrast) "
                  f"against {mean['MASS']:.3f} for STUMPY MASS and {mean['sDTW']:.3f} for subsequence DTW "
                  f"(dtaidistance), end to end: a margin of {margin:+.3f} over the better peer "
                  f"(goal: ≥ +0.1).")
@@ -494,9 +496,9 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
 **End to end** — each method as a user would run it:
 
 - **tg**: `GestureRetriever.default()` (LBG-VQ reduction, multi-scale segments, one-class
-  prefilter, median DTAK with σ = median rule, suppression; contrast off, the default).
-  **tg+contrast**: the same with `contrast=True` (a segment closer, by median DTAK, to another
-  gesture's examples is dropped).
+  prefilter, median DTAK with warp weight 0 and σ = median rule, contrast — a segment closer, by
+  median DTAK, to another gesture's examples is dropped —, suppression).
+  **tg no contrast**: the same with `contrast=False`.
 - **MASS** (STUMPY `stumpy.mass`): the corpus-z-normalised, *unreduced* stream at its own frame
   rate; each example at its own length `m_e`. The per-dimension z-normalised distance profiles are
   combined as `sqrt(mean_d d_d² / m_e)` (= `sqrt(2 (1 − mean_d ρ_d))`, ρ the Pearson correlation
@@ -512,7 +514,7 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   the ends; a kept end's start is the median over the examples of the start of their best warping
   path ending there (`matching_function_startpoint`); score = −distance.
 
-**Ablation** — kernel only, *given torchgesture's segments and prefilter*: MASS and DTW score
+**Ablation** — kernel only, *given torchgesture's segments and prefilter* (against tg no contrast): MASS and DTW score
 torchgesture's own reduced streams, multi-scale segments and prefilter survivors
 (`SessionScores.passed`), and their `(S, L)` matrix goes through torchgesture's suppression
 (`candidate_spans(..., contrast=False, score=M)`), so only the segment score differs.
@@ -528,11 +530,11 @@ example spans (`examples.csv`, the target's label only; contrast also uses the o
 
 
 def _summary(results: dict) -> str:
-    out = [("| corpus | targets | F tg | F tg+contrast | F MASS | F sDTW | margin tg − best peer "
+    out = [("| corpus | targets | F tg | F tg no contrast | F MASS | F sDTW | margin tg − best peer "
             "| ablation: F MASS-seg / DTW-seg |"), "|---|---|---|---|---|---|---|---|"]
     for title, rows in results.values():
         m = {k: _mean(rows, k) for k in E2E + ABLATION}
-        out.append(f"| {title} | {len(rows)} | {m['tg']:.3f} | {m['tg+contrast']:.3f} | {m['MASS']:.3f} "
+        out.append(f"| {title} | {len(rows)} | {m['tg']:.3f} | {m['tg no contrast']:.3f} | {m['MASS']:.3f} "
                    f"| {m['sDTW']:.3f} | {m['tg'] - max(m['MASS'], m['sDTW']):+.3f} "
                    f"| {m['MASS-seg']:.3f} / {m['DTW-seg']:.3f} |")
     return "\n".join(out)
@@ -562,35 +564,35 @@ def _reading(results: dict) -> str:
     tune = {m: float(np.mean([r["tune"][m].f for r in results["bandai"][1]])) for m in mean}
     smean = {m: _mean(sy, m) for m in mean}
     stune = {m: float(np.mean([r["tune"][m].f for r in sy])) for m in mean}
-    best = max((m for m in TG_VARIANTS if m.startswith("σ×")), key=lambda m: tune[m] + stune[m])
+    def both(m):
+        return f"{tune[m]:.3f} / {stune[m]:.3f}"
+
+    old = "w=1 no contrast"
     return f"""\
-- **Waves** are found by every method but MASS (tg / sDTW / MASS: wave_both {f('wave_both', 'tg')} /
-  {f('wave_both', 'sDTW')} / {f('wave_both', 'MASS')}, wave_left {f('wave_left', 'tg')} / {f('wave_left', 'sDTW')} /
-  {f('wave_left', 'MASS')}, wave_right {f('wave_right', 'tg')} / {f('wave_right', 'sDTW')} / {f('wave_right', 'MASS')}).
-  MASS z-normalises every dimension of every window, so the angles of the arm that does not move
-  (noise around a pose) weigh as much as the waving arm's.
-- **bye** is poor for everyone (tg {f('bye', 'tg')}, sDTW {f('bye', 'sDTW')}, MASS {f('bye', 'MASS')}): a `bye` clip is a
-  right-hand wave, so detections land on `wave_right` clips, which count as false; contrast removes
-  the true ones too ({f('bye', 'tg+contrast')}). **guide** (15 acting styles) is where tg loses most:
-  {f('guide', 'tg')} against sDTW {f('guide', 'sDTW')}.
-- **The kernel, not the segments, makes the difference to DTW**: given torchgesture's segments,
-  prefilter and suppression, DTW scores {mean['DTW-seg']:.3f} mean F on Bandai-Namco (end to end
-  {mean['sDTW']:.3f}; tg {mean['tg']:.3f}); guide {f('guide', 'DTW-seg')} vs tg {f('guide', 'tg')}, wave_right {f('wave_right', 'DTW-seg')} vs
-  {f('wave_right', 'tg')}. MASS gains from torchgesture's segments on Bandai-Namco ({mean['MASS']:.3f} → {mean['MASS-seg']:.3f}).
+- **Warp weight 0 is what closed most of the gap.** The defaults before it (Zhou's step weights,
+  no contrast) score {mean[old]:.3f} on Bandai-Namco; Zhou's weights with contrast {mean['w=1']:.3f}, weight 0.5
+  {mean['w=0.5']:.3f}, weight 0 (tg) {mean['tg']:.3f}, sDTW {mean['sDTW']:.3f}. Tune CV F (Bandai-Namco /
+  synthetic): {both(old)} → {both('tg')}. With Zhou's weights every monotone path has the same total
+  weight, so a segment can match by stretching a few well-matching frames; DTW's squared cost per
+  step penalises that, and so does a warp weight below 1 (docs/dtak.md). Given torchgesture's own
+  segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
+- **Waves** are found by tg and sDTW (wave_both {f('wave_both', 'tg')} / {f('wave_both', 'sDTW')}, wave_left
+  {f('wave_left', 'tg')} / {f('wave_left', 'sDTW')}, wave_right {f('wave_right', 'tg')} / {f('wave_right', 'sDTW')}); MASS
+  ({f('wave_both', 'MASS')} / {f('wave_left', 'MASS')} / {f('wave_right', 'MASS')}) z-normalises every dimension of every window, so the
+  angles of the arm that does not move weigh as much as the waving arm's.
+- **bye, byebye, guide** limit everyone (tg {f('bye', 'tg')} / {f('byebye', 'tg')} / {f('guide', 'tg')}, sDTW
+  {f('bye', 'sDTW')} / {f('byebye', 'sDTW')} / {f('guide', 'sDTW')}, MASS {f('bye', 'MASS')} / {f('byebye', 'MASS')} / {f('guide', 'MASS')}): a `bye` clip is a
+  right-hand wave and a `byebye` a two-hand wave, so detections land on `wave_right` / `wave_both`
+  clips, which count as false; and each of these three comes in 15 acting styles, of which the 6
+  examples cover 6: the held-out styles (childish, giant, tired, ...) rank below walking and bowing.
+- **Contrast** (on by default) raises the tune CV F on both corpora ({both('tg no contrast')} without,
+  {both('tg')} with) and the synthetic search F ({smean['tg no contrast']:.3f} → {smean['tg']:.3f}), but lowers the
+  Bandai-Namco search F ({mean['tg no contrast']:.3f} → {mean['tg']:.3f}).
 - **σ rules the issue names** (mean search F, Bandai-Namco / synthetic; tune CV F in the table): the
   default median rule {mean['tg']:.3f} / {smean['tg']:.3f}, the paper's σ = 0.1 {mean['σ=0.1']:.3f} / {smean['σ=0.1']:.3f},
-  Zhou's rule {mean['σ=zhou']:.3f} / {smean['σ=zhou']:.3f}.
-- **Variants** (chosen on the tune CV F of both corpora, then read on search): a wider kernel helps a
-  little on both corpora — the best, {best}: tune CV F {tune['tg']:.3f} → {tune[best]:.3f} (Bandai-Namco), {stune['tg']:.3f} →
-  {stune[best]:.3f} (synthetic); search F {mean['tg']:.3f} → {mean[best]:.3f} and {smean['tg']:.3f} → {smean[best]:.3f}. With
-  σ a few times the median frame distance the kernel `exp(−d²/2σ²) ≈ 1 − d²/2σ²` is in its linear
-  regime, DTAK ranks segments like a squared-cost DTW, and a wider σ no longer changes the ranking
-  (σ×4 and σ×8 agree on Bandai-Namco). It closes at most {mean[best] - mean['tg']:+.3f} of the {max(mean['MASS'], mean['sDTW']) - mean['tg']:.3f}
-  gap to sDTW, so no default was changed here (a default change for a gain this size wants more
-  corpora or seeds than these). Appending frame velocities finds the synthetic head gestures (nod
-  {sy[0]['prf']['+velocity'].f:.2f}, shake {sy[1]['prf']['+velocity'].f:.2f}; they are velocity bursts on a drifting posture) but loses the synthetic
-  hand gestures and the Bandai-Namco waves (mean {mean['+velocity']:.3f} / {smean['+velocity']:.3f}): not a
-  default either.
+  Zhou's rule {mean['σ=zhou']:.3f} / {smean['σ=zhou']:.3f}; wider kernels (σ×2, σ×4: {mean['σ×2']:.3f} / {smean['σ×2']:.3f},
+  {mean['σ×4']:.3f} / {smean['σ×4']:.3f}) do not help with warp weight 0. Appending frame velocities
+  ({mean['+velocity']:.3f} / {smean['+velocity']:.3f}) is not a default either.
 - **Noise**: the synthetic search split is one session with {sum(r['n_truth'] for r in sy)} target gestures in all (1–5 per
   gesture), so one detection moves a synthetic F by up to 0.3–0.5; the Bandai-Namco search streams hold
   {sum(r['n_truth'] for r in results['bandai'][1])}. The tune CV F (3 sessions per corpus) is the steadier number."""
@@ -655,7 +657,7 @@ Per Bandai-Namco target (tg vs the better end-to-end peer): {_losses(bandai)}.
 
 Search-session F (precision / recall) at the CV threshold; margin = F tg − the better of MASS and
 sDTW; seconds = wall time per method for the whole target (fit + score + suppress all 6 sessions;
-for tg+contrast including the DTAK against every other gesture's examples).
+for tg including the DTAK against every other gesture's examples).
 
 {e2e}
 
@@ -669,12 +671,13 @@ differs (tg is the same run as above).
 ## Retriever variants tried (can a principled change widen the margin?)
 
 Search F at the CV threshold, tune CV F in brackets (the variant would be chosen on the tune
-columns and the synthetic corpus, then confirmed on search): `σ×2`, `σ×4`, `σ×8` = the median-rule kernel
-width times 2 / 4 / 8 (`GestureRetriever.default(sigma_factor=...)`); `σ=0.1` = the paper's width on
-z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` / `sigma="zhou"`); `+velocity` = the frame
-velocities (central differences of the unwrapped angles) appended to the angles as features,
-z-normalised with them (a subclass in this script, not a toolkit option). No default was changed:
-see the verdict.
+columns of both corpora, then confirmed on search): `w=1` = Zhou's step weights (`warp_weight=1.0`),
+`w=1 no contrast` = the defaults before warp weight 0, `w=0.5` = half-weight warping steps;
+`σ×2`, `σ×4` = the median-rule kernel width times 2 / 4 (`GestureRetriever.default(sigma_factor=...)`);
+`σ=0.1` = the paper's width on z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` /
+`sigma="zhou"`); `+velocity` = the frame velocities (central differences of the unwrapped angles)
+appended to the angles as features, z-normalised with them (a subclass in this script, not a
+toolkit option). Every variant keeps the other defaults (warp weight 0, contrast on).
 
 {variants_table(results)}
 

@@ -480,7 +480,7 @@ class GestureRetriever(nn.Module):
     """
 
     def __init__(self, reducer: TemporalReducer, segmenter: MultiScaleSegmenter, prefilter, aligner: nn.Module,
-                 normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = False,
+                 normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = True,
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
                  detrend_s: float | None = None):
@@ -536,6 +536,20 @@ class GestureRetriever(nn.Module):
                    MultiScaleSegmenter(start_step=start_step, n_scales=n_scales),
                    OneClassPrefilter(nu=nu, target_accuracy=target_accuracy),
                    MultiScaleDTAK(sigma=sigma, warp_weight=warp_weight), **options)
+
+    @classmethod
+    def paper(cls, **options) -> "GestureRetriever":
+        """The paper taken literally: :meth:`default` with σ = 0.1 on z-normalised angles, Zhou's
+        step weights (``warp_weight=1``, free warping) and no contrast. The defaults differ where
+        a measurement on real and synthetic data said so (``docs/retrieval.md``); ``options``
+        override either.
+
+        >>> r = GestureRetriever.paper()
+        >>> r.aligner.sigma, r.aligner.warp_weight, r.contrast
+        (0.1, 1.0, False)
+        """
+        options = {"sigma": 0.1, "warp_weight": 1.0, "contrast": False, **options}
+        return cls.default(**options)
 
     # ------------------------------------------------------------------ data
 

@@ -59,7 +59,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
                         help="DTAK weight of the warping steps, as for `torchgesture retrieve` (default 0)")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
-                        help="reject segments closer to another gesture's examples (default: off)")
+                        help="reject segments closer to another gesture's examples (default: on; --no-contrast turns it off)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -50,7 +50,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
-                        help="reject segments closer to another gesture's examples (default: off)")
+                        help="reject segments closer to another gesture's examples (default: on; --no-contrast turns it off)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
     parser.add_argument("--summary", metavar="JSON",
                         help="also write the run's figures as JSON: threshold and how it was chosen, sigma, "

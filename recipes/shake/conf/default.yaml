@@ -23,7 +23,7 @@ prefilter_nu: 0.05            # one-class SVM nu
 prefilter_target_accuracy: 0.85
 retrieval_sigma: median       # DTAK kernel width: a number (the paper's 0.1) or a rule from the
                               # examples (median, zhou, mean, nn); median is retrieve's default
-retrieval_contrast: false     # reject segments closer to another gesture's examples (retrieve's default: off)
+retrieval_contrast: true      # reject segments closer to another gesture's examples (retrieve's default: on)
 retrieval_warp_weight: 0      # DTAK weight of the warping steps: 0 (retrieve's default) .. 1 (Zhou's DTAK)
 threshold: cv                 # cv (k-fold CV on the tune sessions) | examples | a number
 threshold_folds: 3
