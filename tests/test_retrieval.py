@@ -1,6 +1,7 @@
 """The composed two-step detector: suppression, threshold cross-validation, retrieval quality, errors."""
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
@@ -218,6 +219,18 @@ def test_fit_state(fitted, corpus):
     assert r.contrast_labels_ == ("shake",)  # hand gestures are another region
     assert 0.1 < r.kept_fraction() < 0.5
     assert r.score_session("synth_002") is r.score_session("synth_002")  # cached
+
+
+def test_forget_drops_one_session_and_recomputes_it(fitted):
+    r = copy.copy(fitted["nod"]).without_caches()
+    before = r.score_session("synth_002")
+    r.score_session("synth_001")
+    r.forget("synth_002")
+    assert "synth_002" not in r._scores and "synth_002" not in r._streams and "synth_001" in r._scores
+    again = r.score_session("synth_002")
+    assert again is not before
+    torch.testing.assert_close(again.score, before.score, rtol=0, atol=0, equal_nan=True)
+    r.forget("never_scored")  # nothing cached: nothing to drop
 
 
 def test_threshold_cv_on_one_tune_session(fitted):

@@ -337,8 +337,7 @@ class RetrievalModule(L.LightningModule):
                 error = (type(err).__name__, str(err), None, None)
             return SessionCandidates(name, (), 0, 0, math.nan, self.global_rank, time.perf_counter() - t0, error)
         finally:
-            for cache in (r._streams, r._reductions, r._scores):  # memory stays one session's worth
-                cache.pop(name, None)
+            r.forget(name)  # memory stays one session's worth
 
 
 class _SessionData(L.LightningDataModule):

@@ -878,6 +878,12 @@ class GestureRetriever(nn.Module):
         other._streams, other._reductions, other._scores = {}, {}, {}
         return other
 
+    def forget(self, name: str) -> None:
+        """Drop one session's cached stream, reduction and scores (a later call recomputes them),
+        e.g. to keep memory at one session's worth while scoring a long list."""
+        for cache in (self._streams, self._reductions, self._scores):
+            cache.pop(name, None)
+
     def forward(self, name: str) -> list[Span]:
         """Detections in one session at :attr:`decision_threshold`."""
         return self.retrieve([name])
