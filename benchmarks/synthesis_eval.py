@@ -26,8 +26,10 @@ Issue #4 (measure the DBN) and issue #7 (compare it with the Lightning GRU), on 
 Generators: ``DBN (Viterbi)`` (the default synthesis) and ``DBN (MMSE)`` are one trained DBN
 with the two synthesis methods; ``GRU`` is :class:`~torchgesture.models.GRUGenerator`; all with
 the default slerp smoothing (0.03 s). An ablation of the DBN (shared vs exclusive states;
-Viterbi, MMSE or a posterior sample; smoothing 0.1 vs 0.03 s) runs the same fidelity test on the
-BEAT2 speech. Seeds are fixed (corpus,
+Viterbi, MMSE or a posterior sample; smoothing 0.1 vs 0.03 s; speech stream weight 1 or 0.3)
+runs the same fidelity test on the BEAT2 speech. A *ceiling* runs the detectors over the planted
+gestures of the training sessions back to back: the detections per minute of real gestures,
+and the ratio a generator of nothing but real gestures would reach. Seeds are fixed (corpus,
 k-means, Lightning). Writes section ``synthesis`` of docs/results.md and two figures
 (``synthesis_fidelity.png``, ``synthesis_trajectories.png``).
 
@@ -64,8 +66,10 @@ GOALS = {"nod": 3.0, "shake": 3.0, "so_what": 2.0, "to_fro": 2.0, "regress": 2.0
 #: BEAT2 takes whose speech drives the fidelity test; the first has recorded motion too.
 BEAT2_TAKES = ("2_scott_0_1_1", "2_scott_0_2_2", "2_scott_0_3_3", "2_scott_0_4_4", "2_scott_0_5_5")
 GENERATORS = ("DBN (Viterbi)", "DBN (MMSE)", "GRU")
-#: DBN variants of the ablation: (exclusive states per gesture, method, smoothing in s).
-ABLATION = tuple((e, m, tau) for e in (0, 4) for m in ("viterbi", "mmse", "sample") for tau in (0.1, 0.03))
+#: DBN variants of the ablation: (exclusive states per gesture, method, smoothing in s, speech
+#: stream weight); the last two down-weight the speech (``synthesize(speech_weight=)``).
+ABLATION = (tuple((e, m, tau, 1.0) for e in (0, 4) for m in ("viterbi", "mmse", "sample") for tau in (0.1, 0.03))
+            + ((0, "viterbi", 0.03, 0.3), (4, "viterbi", 0.03, 0.3)))
 
 
 @dataclasses.dataclass
@@ -294,13 +298,51 @@ def ablation(models: dict, detections: dict, speech: list[Speech], train_session
             exclusive_states={g: cfg.exclusive for g in gestures}).fit(speech_runs, [norm.transform(x) for x in motion],
                                                                          constraint)
     generators = {}
-    for e, method, tau in ABLATION:
-        name = f"{'exclusive' if e else 'shared'} states, {method}, τ = {tau:g} s"
+    for e, method, tau, w in ABLATION:
+        name = f"{'exclusive' if e else 'shared'} states, {method}, τ = {tau:g} s" + (f", speech weight {w:g}" if w != 1 else "")
         generators[name] = {
-            region: (lambda s, c, sp, d=(exclusive[region] if e else models[region]["DBN"]), mth=method, t=tau:
-                     d.synthesize(s, c, speaking=sp, method=mth, smoothing=t))
+            region: (lambda s, c, sp, d=(exclusive[region] if e else models[region]["DBN"]), mth=method, t=tau, w=w:
+                     d.synthesize(s, c, speaking=sp, method=mth, smoothing=t, speech_weight=w))
             for region in GESTURES}
     return fidelity(models, detections, speech, work, "ablation", cfg.progress, generators)
+
+
+def ceiling(corpus: Path, detections: dict, models: dict, sessions: list[str], work: Path) -> dict[str, tuple[int, int, float]]:
+    """How often each detector fires on *real* gestures back to back: the planted gestures of
+    ``sessions`` (``truth.csv``) concatenated into one clip, searched like the synthesized clips.
+    ``{gesture: (planted gestures, detections, minutes)}``. ``ceiling / unconstrained rate`` is the
+    fidelity ratio that a generator producing nothing but real gestures under the constraint would
+    reach against a given unconstrained motion."""
+    from torchgesture.io.annotations import read_csv
+
+    truth = read_csv(corpus / "truth.csv")
+    out = {}
+    for region, gestures in GESTURES.items():
+        data = models[region]["data"]
+        for g in gestures:
+            parts = []
+            for span in truth:
+                if span.label == g and span.session in sessions:
+                    x = data.motion[data.sessions.index(span.session)]
+                    parts.append(x[round(span.start * data.fps):round(span.end * data.fps)])
+            if not parts:
+                out[g] = (0, 0, 0.0)
+                continue
+            clip = torch.cat(parts).float()
+            found = detect(detections[g][0], {"clip": clip}, region, data.fps, work / "ceiling" / g)["clip"]
+            out[g] = (len(parts), len(found), clip.shape[0] / data.fps / 60)
+    return out
+
+
+def ceiling_table(res: dict) -> str:
+    lines = ["| gesture | planted gestures (min) | detections (per min) | DBN (Viterbi) without constraint, per min "
+             "| ratio of real gestures | goal |", "|---|---:|---:|---:|---:|---:|"]
+    for g, (n, found, mins) in res["ceiling"].items():
+        c0, m0 = rate(res["beat2"], "DBN (Viterbi)", g, "none")
+        top = found / mins if mins else math.nan
+        bound = (top / (c0 / m0)) if c0 else math.inf
+        lines.append(f"| {g} | {n} ({mins:.1f}) | {found} ({top:.1f}) | {c0 / m0:.1f} | {_fmt_ratio(bound)} | ≥ {GOALS[g]:g}× |")
+    return "\n".join(lines)
 
 
 def ablation_table(rows: list[dict]) -> str:
@@ -522,8 +564,11 @@ def run(cfg: Config, work: Path, data_dir: Path, wavs: list[Path] | None = None,
         n_frames = d.speech[i].shape[0] if cfg.seconds <= 0 else min(d.speech[i].shape[0], round(cfg.seconds * fps))
         held.append(Speech(n, d.speech[i][:n_frames], d.speaking[i][:n_frames]))
     synth_rows = fidelity(models, detections, held, work, "heldout", cfg.progress) if held else []
-    log("ablation of the DBN (shared/exclusive states, Viterbi/MMSE/sample, smoothing 0.1/0.03 s)")
+    log("ablation of the DBN (shared/exclusive states, Viterbi/MMSE/sample, smoothing 0.1/0.03 s, speech weight)")
     ablation_rows = ablation(models, detections, speech, train_sessions, cfg, work)
+    top = ceiling(corpus, detections, models, train_sessions, work)
+    log("planted gestures back to back (detections/min): "
+        + ", ".join(f"{g} {f / m:.1f}" if m else f"{g} -" for g, (_, f, m) in top.items()))
     log(f"({time.perf_counter() - t0:.0f} s)")
 
     t0 = stage("5/6 plausibility: CCA and angular speed against recorded motion")
@@ -546,7 +591,7 @@ def run(cfg: Config, work: Path, data_dir: Path, wavs: list[Path] | None = None,
             "split": split, "detections": {g: len(f) for g, (_, f) in detections.items()},
             "thresholds": {g: (r.decision_threshold, r.default_threshold_) for g, (r, _) in detections.items()},
             "recorded_rate": recorded_rate, "models": models, "speech": speech, "beat2": beat2_rows,
-            "heldout_fidelity": synth_rows, "ablation": ablation_rows, "plausibility": plaus, "seconds": time.perf_counter() - began}
+            "heldout_fidelity": synth_rows, "ablation": ablation_rows, "ceiling": top, "plausibility": plaus, "seconds": time.perf_counter() - began}
 
 
 def markdown(res: dict, figs: tuple[str, str] | None) -> str:
@@ -590,9 +635,14 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
             f"speech): {rec}.", "", "Every target under every constraint (BEAT2 speech):", ""]
     for gen in GENERATORS:
         out.append(specificity_table(res["beat2"], gen))
-    out += ["### DBN ablation: states, synthesis method, smoothing", "",
+    out += ["*Ceiling*: the planted gestures of the training sessions (`truth.csv`) back to back in one clip, "
+            "searched like the synthesized clips: real gestures, one after another, give this many detections "
+            "per minute. A generator that produced nothing but real gestures under the constraint would reach "
+            "the ratio in the fifth column against the unconstrained DBN motion.", "", ceiling_table(res), ""]
+    out += ["### DBN ablation: states, synthesis method, smoothing, speech weight", "",
             "`viterbi`: the most likely state path (the default); `mmse`: the posterior-mean motion; `sample`: "
-            "a state path drawn from the posterior (seed 0).", "",
+            "a state path drawn from the posterior (seed 0); *speech weight*: the speech log-densities scaled by it "
+            "before decoding (`synthesize(speech_weight=)`).", "",
             "Ratio of detections/min with the constraint to without (counts with/without), BEAT2 speech, "
             f"cross-validated threshold; exclusive: {cfg.exclusive} states reserved for each gesture "
             "(Sadoughi & Busso 2019), the rest shared.", "", ablation_table(res["ablation"]), ""]

@@ -12,6 +12,7 @@ from torchgesture.dbn import ConstrainedDBN
 from torchgesture.io import Span, read_motion
 from torchgesture.io.annotations import write_csv, write_textgrid
 from torchgesture.io.npz import write_npz
+from torchgesture.speech import prosody_from_file
 
 SR, FPS, SECONDS = 16000, 30.0, 6.0
 
@@ -116,6 +117,14 @@ def test_synthesize_with_textgrid_and_viterbi(corpus, trained, tmp_path):
     posture = model.motion_norm.inverse_transform(model.mean_posture_.float())
     silent = torch.arange(180) / FPS < 0.2  # before the first word
     torch.testing.assert_close(head[silent], posture.expand(int(silent.sum()), 3), atol=1e-3, rtol=0)
+    # --speech-weight reaches the model: the same as the API call with that weight
+    weighted = tmp_path / "weighted.npz"
+    assert main(["synthesize", "--model", str(trained), "--audio", str(root / "s1.wav"), "--textgrid",
+                 str(root / "s1.TextGrid"), "--constraint", "nod", "--speech-weight", "0.2", "--smoothing", "0",
+                 "--out", str(weighted)]) == 0
+    prosody = prosody_from_file(root / "s1.wav", model.fps, textgrid=root / "s1.TextGrid")
+    expected = model.synthesize(prosody.features, "nod", speaking=prosody.speaking, smoothing=0, speech_weight=0.2)
+    torch.testing.assert_close(read_motion(weighted).region("head"), expected, atol=1e-4, rtol=0)
 
 
 def test_synthesize_errors(corpus, trained, tmp_path, capsys):
@@ -130,6 +139,9 @@ def test_synthesize_errors(corpus, trained, tmp_path, capsys):
     soundfile.write(str(short), np.zeros(100), SR)
     assert main(["synthesize", "--model", str(trained), "--audio", str(short), "--out", str(tmp_path / "y.npz")]) == 2
     assert "shorter than one" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse refuses a negative stream weight
+        main(base + ["--speech-weight", "-1"])
+    assert "non-negative" in capsys.readouterr().err
     assert main(base[:-1] + [str(tmp_path / "x.csv")]) == 2
     assert "must be .npz or .bvh" in capsys.readouterr().err
     assert main(["synthesize", "--model", str(tmp_path / "missing.pt"), "--audio", str(short), "--out", "z.npz"]) == 2

@@ -400,6 +400,31 @@ def test_synthesize_speaking_mask_and_outputs(planted_model):
     torch.testing.assert_close(many[0], model.synthesize(s[0], 1, smoothing=0))
 
 
+def test_speech_weight_lets_the_constraint_steer_the_path():
+    # speech favours state 0 by ~6.75 nats a frame; constraint 1's transitions favour state 1 by
+    # log(0.9 / 0.1) = 2.2: the full speech weight keeps state 0, a small one follows the constraint
+    m = ConstrainedDBN(n_states=2, n_constraints=2, reg_covar=0.0)
+    m.prior_ = torch.tensor([[0.9, 0.1], [0.1, 0.9]], dtype=torch.float64)
+    m.transition_ = m.prior_[:, None, :].expand(2, 2, 2).clone()
+    m.speech_mean_ = torch.stack([torch.zeros(DS), torch.full((DS,), 1.5)]).double()
+    m.speech_cov_ = torch.eye(DS, dtype=torch.float64).expand(2, DS, DS).clone()
+    m.motion_mean_ = torch.tensor([[0.0] * DM, [1.0] * DM], dtype=torch.float64)
+    m.motion_cov_ = torch.eye(DM, dtype=torch.float64).expand(2, DM, DM).clone()
+    m.mean_posture_ = torch.zeros(DM, dtype=torch.float64)
+    speech = torch.randn(300, DS, generator=torch.Generator().manual_seed(0))
+    for method in ("viterbi", "mmse", "sample"):
+        gesture = [float(m.synthesize(speech, 1, method=method, smoothing=0, speech_weight=w)[:, 0].mean())
+                   for w in (1.0, 0.5, 0.2, 0.0)]
+        assert gesture[0] < 0.2 and gesture[-1] > 0.8, (method, gesture)
+        assert all(a <= b + 0.05 for a, b in zip(gesture, gesture[1:])), (method, gesture)
+        # under constraint 0 the transitions agree with the speech: state 0 whatever the weight
+        assert float(m.synthesize(speech, 0, method=method, smoothing=0, speech_weight=0.2)[:, 0].mean()) < 0.2
+    assert torch.equal(m.synthesize(speech, 1, smoothing=0), m.synthesize(speech, 1, smoothing=0, speech_weight=1.0))
+    for bad in (-0.5, math.inf, math.nan):
+        with pytest.raises(ValueError, match="speech_weight"):
+            m.synthesize(speech, 1, speech_weight=bad)
+
+
 def test_synthesize_smooths_and_denormalises(planted_model):
     model, (s, _, _) = planted_model
     raw = model.synthesize(s[1], 1, method="mmse", smoothing=0)

@@ -49,6 +49,21 @@ def test_fidelity_rows_are_complete_and_consistent(se, result):
     assert len(rows) == sum(len(gs) * (len(gs) + 1) for gs in se.GESTURES.values()) * len(se.GENERATORS)
 
 
+def test_ceiling_counts_the_planted_gestures(se, result):
+    res, _ = result
+    from torchgesture.io.annotations import read_csv
+
+    truth = read_csv(res["corpus"] / "truth.csv")
+    assert set(res["ceiling"]) == set(se.GOALS)
+    fps = res["models"]["head"]["data"].fps
+    for g, (n, found, minutes) in res["ceiling"].items():
+        planted = [s for s in truth if s.label == g and s.session in res["train"]]
+        assert n == len(planted) and found >= 0
+        assert minutes == pytest.approx(sum(s.end - s.start for s in planted) / 60, abs=n / fps / 60 + 1e-9)  # rounding: at most a frame each
+    # real nods back to back: the nod detector finds some
+    assert res["ceiling"]["nod"][1] > 0
+
+
 def test_detect_on_recorded_motion_matches_the_retriever(se, result):
     """The clip detector is the fitted retriever: on a recorded session it finds what retrieve() finds."""
     res, tmp = result
@@ -78,6 +93,7 @@ def test_plausibility_and_report(se, result):
         assert len({r["frames"] for r in rows if r["region"] == region}) == 1
     text = se.markdown(res, ("a.png", "b.png"))
     assert "### Constraint fidelity" in text and "### Plausibility" in text and "| nod | ≥ 3×" in text
+    assert "*Ceiling*" in text and "speech weight 0.3" in text
     pngs = (tmp / "fidelity.png", tmp / "trajectories.png")
     se.figures(res["beat2"], res["models"], res["speech"][0], *pngs)
     assert all(p.stat().st_size > 1000 for p in pngs)

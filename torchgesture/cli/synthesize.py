@@ -30,6 +30,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--method", choices=("viterbi", "mmse", "sample"), default=None,
                         help="DBN only: the most likely state path (viterbi, the default), the posterior-mean "
                              "motion (mmse) or a posterior sample (sample)")
+    parser.add_argument("--speech-weight", type=non_negative, default=None,
+                        help="DBN only: stream weight of the speech log-densities (default 1; below 1 the "
+                             "constraint steers the state path more, see docs/dbn.md)")
     parser.add_argument("--smoothing", type=non_negative, default=None,
                         help="slerp smoothing time constant in seconds, 0 = off (default: the model's, 0.03)")
     parser.add_argument("--reference", default=None, help="BVH whose skeleton a .bvh output uses")
@@ -49,6 +52,10 @@ def run(args) -> int:
         if not isinstance(model, ConstrainedDBN):
             raise TorchGestureError(f"{args.model}: --method applies to DBN models only")
         options["method"] = args.method
+    if args.speech_weight is not None:
+        if not isinstance(model, ConstrainedDBN):
+            raise TorchGestureError(f"{args.model}: --speech-weight applies to DBN models only")
+        options["speech_weight"] = args.speech_weight
     if model.region not in ("head", "hands"):
         raise TorchGestureError(f"{args.model}: the model does not name its region (head or hands)")
     if args.region is not None and model.region != args.region:

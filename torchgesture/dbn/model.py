@@ -574,7 +574,8 @@ class ConstrainedDBN:
 
     # ------------------------------------------------------------------------------ synthesis
     def synthesize(self, speech, constraint, speaking=None, method: str = "viterbi",
-                   smoothing: float | None = None, fps: float | None = None, seed: int | None = None):
+                   smoothing: float | None = None, fps: float | None = None, seed: int | None = None,
+                   speech_weight: float = 1.0):
         """Motion from speech and the constraint (motion hidden).
 
         Each run of speaking frames is an independent sequence; the posterior over states given
@@ -591,6 +592,12 @@ class ConstrainedDBN:
           (:func:`~torchgesture.dbn.sample_paths`, seeded by ``seed``): it keeps the switching
           rate of the learned transitions, which the single most likely path does not.
 
+        ``speech_weight`` is an HTS-style stream weight: the speech log-densities are multiplied by
+        it before decoding (``P(speech | H)^w``), so ``w < 1`` lets the constraint's transitions
+        steer the state path more and ``w = 0`` follows the transitions alone. It changes only
+        the synthesis, not the trained model; ``docs/dbn.md`` records what it does to the
+        constraint fidelity (it does not reach the issue's goals).
+
         Silent frames (``speaking`` False) take the average training posture. The result is
         converted back through ``motion_norm`` (if any) and smoothed by :func:`slerp_smooth`.
 
@@ -604,6 +611,8 @@ class ConstrainedDBN:
                 (``fps`` or the model's), else no smoothing; ``0`` disables.
             fps: frame rate of the speech features (default: the model's).
             seed: seeds ``method="sample"`` (default: the model's ``seed``).
+            speech_weight: stream weight ``w >= 0`` of the speech log-densities (default 1, the
+                model's own posterior).
 
         Returns:
             ``(T, Dm)`` float32 (a list of them for a list input).
@@ -611,6 +620,8 @@ class ConstrainedDBN:
         self._check_fitted()
         if method not in ("mmse", "viterbi", "sample"):
             raise ValueError(f"method must be 'viterbi', 'mmse' or 'sample', got {method!r}")
+        if not (math.isfinite(speech_weight) and speech_weight >= 0):
+            raise ValueError(f"speech_weight must be finite and >= 0, got {speech_weight}")
         single, s_list, _, c_list = self._sequences(speech, None, constraint, need_motion=False)
         if speaking is None:
             sp_list = [torch.ones(x.shape[0], dtype=torch.bool) for x in s_list]
@@ -642,7 +653,7 @@ class ConstrainedDBN:
         if segs:
             params = self._device_params()
             for batch in self._batches(seg_s, None, seg_c):
-                log_b = self._emission(batch, params, with_motion=False)
+                log_b = self._emission(batch, params, with_motion=False) * speech_weight
                 if method == "mmse":
                     gamma = forward_backward(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"]).gamma
                     motion = gamma @ params["motion_mean_"]
