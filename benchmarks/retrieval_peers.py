@@ -592,7 +592,10 @@ def _reading(results: dict) -> str:
   default median rule {mean['tg']:.3f} / {smean['tg']:.3f}, the paper's σ = 0.1 {mean['σ=0.1']:.3f} / {smean['σ=0.1']:.3f},
   Zhou's rule {mean['σ=zhou']:.3f} / {smean['σ=zhou']:.3f}; wider kernels (σ×2, σ×4: {mean['σ×2']:.3f} / {smean['σ×2']:.3f},
   {mean['σ×4']:.3f} / {smean['σ×4']:.3f}) do not help with warp weight 0. Appending frame velocities
-  ({mean['+velocity']:.3f} / {smean['+velocity']:.3f}) is not a default either.
+  ({mean['+velocity']:.3f} / {smean['+velocity']:.3f}) finds the synthetic head gestures (velocity bursts on a drifting
+  posture: tune CV F {stune['tg']:.3f} → {stune['+velocity']:.3f}) but not the real ones (Bandai-Namco tune CV F
+  {tune['tg']:.3f} → {tune['+velocity']:.3f}), so it is not a default: a default must raise the tune CV F of both corpora,
+  as warp weight 0 and contrast did.
 - **Noise**: the synthetic search split is one session with {sum(r['n_truth'] for r in sy)} target gestures in all (1–5 per
   gesture), so one detection moves a synthetic F by up to 0.3–0.5; the Bandai-Namco search streams hold
   {sum(r['n_truth'] for r in results['bandai'][1])}. The tune CV F (3 sessions per corpus) is the steadier number."""
@@ -670,8 +673,8 @@ differs (tg is the same run as above).
 
 ## Retriever variants tried (can a principled change widen the margin?)
 
-Search F at the CV threshold, tune CV F in brackets (the variant would be chosen on the tune
-columns of both corpora, then confirmed on search): `w=1` = Zhou's step weights (`warp_weight=1.0`),
+Search F at the CV threshold, tune CV F in brackets (a variant becomes a default only if it raises
+the tune CV F of both corpora; search F confirms): `w=1` = Zhou's step weights (`warp_weight=1.0`),
 `w=1 no contrast` = the defaults before warp weight 0, `w=0.5` = half-weight warping steps;
 `σ×2`, `σ×4` = the median-rule kernel width times 2 / 4 (`GestureRetriever.default(sigma_factor=...)`);
 `σ=0.1` = the paper's width on z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` /
