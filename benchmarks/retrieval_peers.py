@@ -89,25 +89,8 @@ TG_VARIANTS = {# Zhou's step weights (free warping): alone, and the defaults bef
                "σ=0.1": {"sigma": 0.1}, "σ=zhou": {"sigma": "zhou"}}
 
 
-def _velocity(x: torch.Tensor, fps: float) -> torch.Tensor:
-    """``(T, D)`` degrees → ``(T, D)`` degrees/s: central differences of the unwrapped angles."""
-    d = torch.remainder(torch.diff(x.double(), dim=0) + 180.0, 360.0) - 180.0
-    return (torch.cat([d[:1], (d[1:] + d[:-1]) / 2, d[-1:]]) * fps).to(x.dtype)
-
-
-class _VelocityRetriever(GestureRetriever):
-    """The default retriever on the angles with their frame velocities appended (``(T, 2D)``,
-    z-normalised together), a variant tried here, not an option of the toolkit."""
-
-    def _features(self, session):
-        x = super()._features(session)
-        return torch.cat([x, _velocity(x, session.fps)], 1)
-
-
 def _retriever(options: dict | None) -> GestureRetriever:
-    options = dict(options or {})
-    cls = _VelocityRetriever if options.pop("velocity", False) else GestureRetriever
-    return cls.default(**options)
+    return GestureRetriever.default(**(options or {}))
 
 
 @contextlib.contextmanager
@@ -679,8 +662,7 @@ the tune CV F of both corpora; search F confirms): `w=1` = Zhou's step weights (
 `σ×2`, `σ×4` = the median-rule kernel width times 2 / 4 (`GestureRetriever.default(sigma_factor=...)`);
 `σ=0.1` = the paper's width on z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` /
 `sigma="zhou"`); `+velocity` = the frame velocities (central differences of the unwrapped angles)
-appended to the angles as features, z-normalised with them (a subclass in this script, not a
-toolkit option). Every variant keeps the other defaults (warp weight 0, contrast on).
+appended to the angles as features, z-normalised with them (`velocity=True`). Every variant keeps the other defaults (warp weight 0, contrast on).
 
 {variants_table(results)}
 

@@ -129,14 +129,12 @@ def splits(corpus: Path) -> tuple[dict[str, str], list[str], list[str]]:
 def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> dict[str, tuple[object, list[Span]]]:
     """``{gesture: (fitted GestureRetriever, detections over every session)}``, threshold by
     3-fold CV on the tune sessions. ``velocity_head``: the head detectors see the angles with their
-    frame velocities appended (the ``+velocity`` variant of ``benchmarks/retrieval_peers.py``,
+    frame velocities appended (``GestureRetriever(velocity=True)``, the ``+velocity`` variant of ``benchmarks/retrieval_peers.py``,
     far more precise on the synthetic head), to check how much the labels' quality matters."""
     from torchgesture.evaluate import precision_recall_f
     from torchgesture.io.annotations import read_csv
     from torchgesture.retrieval import GestureRetriever
 
-    if velocity_head:
-        from benchmarks.retrieval_peers import _VelocityRetriever
     split = splits(corpus)[0]
     tune = sorted(n for n, s in split.items() if s == "tune")
     truth = read_csv(corpus / "truth.csv")
@@ -144,8 +142,8 @@ def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> d
     for region, gestures in GESTURES.items():
         for g in gestures:
             t0 = time.perf_counter()
-            cls = _VelocityRetriever if velocity_head and region == "head" else GestureRetriever
-            r = cls.default().fit(corpus, corpus / "examples.csv", g, region)
+            r = GestureRetriever.default(velocity=velocity_head and region == "head")
+            r.fit(corpus, corpus / "examples.csv", g, region)
             r.fit_threshold([s for s in truth if s.session in tune], sessions=tune)
             found = r.retrieve(progress=progress)
             p = precision_recall_f(found, truth, g, sorted(split))

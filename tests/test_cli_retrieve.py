@@ -65,6 +65,10 @@ def test_threshold_sessions_and_sigma(corpus, tmp_path, capsys):
     assert retrieve(corpus, tmp_path / "paper.csv", "--sigma", "0.1", "--contrast") == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "sigma 0.1;" in line and "contrast on" in line and "examples only" in line
+    assert retrieve(corpus, tmp_path / "vel.csv", "--velocity", "--warp-weight", "1", "--threshold", "0.5",
+                    "--sessions", "synth_002", "--summary", str(tmp_path / "vel.json")) == 0
+    record = json.loads((tmp_path / "vel.json").read_text())
+    assert record["velocity"] is True and record["warp_weight"] == 1.0 and "warp weight 1;" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("extra, message", [

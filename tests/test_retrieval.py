@@ -255,6 +255,19 @@ def test_retrieval_beats_chance(fitted, corpus, label, floor, margin):
     assert all(a.end <= b.start for ds in by_session.values() for a, b in zip(ds, ds[1:]))
 
 
+def test_velocity_features_find_the_synthetic_head_gestures(fitted, corpus):
+    # the synthetic head drifts in posture; nods and shakes are velocity bursts on top of it
+    truth = read_csv(corpus / "truth.csv")
+    for label, floor in (("nod", 0.8), ("shake", 0.75)):
+        r = GestureRetriever.default(velocity=True).fit(corpus, corpus / "examples.csv", label, "head")
+        assert r.example_frames_.shape[2] == 6  # (yaw, pitch, roll) and their velocities
+        r.fit_threshold(truth, sessions=["synth_002"])
+        plain, with_velocity = held_out_f(fitted[label], corpus)[2], held_out_f(r, corpus)[2]
+        assert with_velocity.f >= floor and with_velocity.f >= plain.f + 0.1, (plain, with_velocity)
+    with pytest.raises(ValueError, match="velocity"):
+        GestureRetriever.default(velocity="yes")
+
+
 def test_search_another_corpus_is_retrieve_there(fitted, corpus, tmp_path):
     import shutil
 

@@ -393,6 +393,19 @@ def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float =
 # the retriever
 
 
+def _velocity(x: torch.Tensor, fps: float) -> torch.Tensor:
+    """``x (T, D)`` degrees → ``(T, D)`` degrees/s: central differences of the unwrapped angles
+    (one-sided at the ends), so a ±180° crossing is a small step, not a jump.
+
+    >>> _velocity(torch.tensor([[170.0], [-170.0], [-150.0]]), fps=10.0).squeeze(1)
+    tensor([200., 200., 200.])
+    """
+    d = torch.remainder(torch.diff(x.double(), dim=0) + 180.0, 360.0) - 180.0
+    if len(d) == 0:
+        return torch.zeros_like(x)
+    return (torch.cat([d[:1], (d[1:] + d[:-1]) / 2, d[-1:]]) * fps).to(x.dtype)
+
+
 def _detrend(x: torch.Tensor, window: int) -> torch.Tensor:
     """``x (T, D)`` degrees minus its centred moving average over ``window`` frames (shrinking at
     the ends), computed on the unwrapped angles so a ±180° crossing is not averaged through 0.
@@ -453,6 +466,10 @@ class GestureRetriever(nn.Module):
             aligner, ``aligner_``.
         detrend_s: subtract a centred moving average of this many seconds from the angles before
             everything else (``None``: the paper's absolute angles; see ``docs/retrieval.md``).
+        velocity: append each angle's velocity (degrees/s, central differences of the unwrapped
+            angles) to the angles, ``(T, 2D)`` features z-normalised together: finds gestures
+            that are velocity bursts on a drifting posture (the synthetic nods and shakes), not
+            a default (it loses real arm gestures; ``docs/retrieval.md``).
 
     Attributes (after :meth:`fit`):
         label_, region_: the target gesture and its region.
@@ -483,7 +500,7 @@ class GestureRetriever(nn.Module):
                  normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = True,
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
-                 detrend_s: float | None = None):
+                 detrend_s: float | None = None, velocity: bool = False):
         super().__init__()
         self.reducer = reducer
         self.segmenter = segmenter
@@ -506,6 +523,9 @@ class GestureRetriever(nn.Module):
         if detrend_s is not None and not detrend_s > 0:
             raise ValueError(f"detrend_s must be a positive number of seconds or None, got {detrend_s}")
         self.detrend_s = detrend_s
+        if not isinstance(velocity, bool):
+            raise ValueError(f"velocity must be True or False, got {velocity!r}")
+        self.velocity = velocity
         self.threshold_fit_: ThresholdFit | None = None
         self._streams: dict[str, tuple[torch.Tensor, float]] = {}
         self._reductions: dict[str, Reduction] = {}
@@ -554,9 +574,12 @@ class GestureRetriever(nn.Module):
     # ------------------------------------------------------------------ data
 
     def _features(self, session: Session) -> torch.Tensor:
-        """The region's ``(T, D)`` angles, minus their moving average when ``detrend_s`` is set."""
+        """The region's ``(T, D)`` angles, minus their moving average when ``detrend_s`` is set,
+        with their velocities appended (``(T, 2D)``) when ``velocity`` is."""
         x = session.region(self.region_).to(torch.float32)
-        return x if self.detrend_s is None else _detrend(x, max(1, round(self.detrend_s * session.fps)))
+        if self.detrend_s is not None:
+            x = _detrend(x, max(1, round(self.detrend_s * session.fps)))
+        return torch.cat([x, _velocity(x, session.fps)], 1) if self.velocity else x
 
     def _region(self, name: str) -> tuple[torch.Tensor, float]:
         """The session's z-normalised region ``(T, D)`` and fps (cached)."""

@@ -47,6 +47,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
                         help="DTAK weight of the warping steps in [0, 1]: 1 = Zhou's DTAK (warping is free), "
                              "default 0 (only matched frame pairs count; measured best, docs/dtak.md)")
+    parser.add_argument("--velocity", action="store_true",
+                        help="append the angles' velocities to them as features (finds velocity bursts on a "
+                             "drifting posture; off by default, see docs/retrieval.md)")
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
@@ -115,7 +118,7 @@ def run(args) -> int:
         if missing:
             raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
                               f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
-    options = {"threshold": args.threshold, "detrend_s": args.detrend}
+    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity}
     if args.warp_weight is not None:
         options["warp_weight"] = args.warp_weight
     if args.contrast is not None:
@@ -167,7 +170,8 @@ def run(args) -> int:
     if args.summary:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
-                   "warp_weight": float(getattr(retriever.aligner_, "warp_weight", 1.0)), "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
+                   "warp_weight": float(getattr(retriever.aligner_, "warp_weight", 1.0)),
+                   "velocity": retriever.velocity, "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
