@@ -89,10 +89,6 @@ TG_VARIANTS = {# Zhou's step weights (free warping): alone, and the defaults bef
                "σ=0.1": {"sigma": 0.1}, "σ=zhou": {"sigma": "zhou"}}
 
 
-def _retriever(options: dict | None) -> GestureRetriever:
-    return GestureRetriever.default(**(options or {}))
-
-
 @contextlib.contextmanager
 def _one_numba_thread():
     """stumpy's numba kernels spin threads that fight for the 2 shared cores: one call cost ~110 ms
@@ -248,14 +244,18 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         row["time"][method] = seconds
         row["n_candidates"][method] = sum(len(cands[n]) for n in names)
 
-    for method, contrast in (("tg", True), ("tg no contrast", False)):
+    def run_tg(method, options):
+        """Fit ``GestureRetriever.default(**tg_options, **options)``, score with its own contrast setting."""
         t0 = time.perf_counter()
-        r = _retriever(tg_options).fit(corpus, corpus / "examples.csv", label, region)
-        scores = {n: r.score_session(n, contrast=contrast) for n in names}
-        cands = {n: candidate_spans(scores[n], contrast=contrast) for n in names}
+        r = GestureRetriever.default(**{**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label,
+                                                                              region)
+        scores = {n: r.score_session(n) for n in names}
+        cands = {n: candidate_spans(scores[n], contrast=r.contrast) for n in names}
         record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
-        if not contrast:
-            base, base_scores = r, scores
+        return r, scores
+
+    run_tg("tg", {"contrast": True})
+    base, base_scores = run_tg("tg no contrast", {"contrast": False})
 
     # the peers see the corpus-z-normalised angles (the retriever's ZNorm), unreduced
     streams = {n: base._region(n) for n in names}
@@ -270,11 +270,7 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         record(method, cands, durations, time.perf_counter() - t0)
 
     for method, options in TG_VARIANTS.items():
-        t0 = time.perf_counter()
-        r = _retriever({**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label, region)
-        scores = {n: r.score_session(n) for n in names}
-        cands = {n: candidate_spans(scores[n], contrast=r.contrast) for n in names}
-        record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
+        run_tg(method, options)
 
     row["peer_inputs"] = (streams, durations, examples)  # for the exclusion-zone sweep (popped by main)
     if ablation:

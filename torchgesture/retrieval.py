@@ -42,7 +42,7 @@ from torch import nn
 from ._runtime import torch_threads
 from .errors import FormatError
 from .evaluate import PRF, pr_curve, precision_recall_f
-from .features import ZNorm
+from .features import ZNorm, _unwrap_degrees
 from .io.session import REGION_DIMS, Corpus, Session
 from .io.spans import Span
 from .reduce import Reduction, TemporalReducer, original_span, reduce_span
@@ -400,10 +400,9 @@ def _velocity(x: torch.Tensor, fps: float) -> torch.Tensor:
     >>> _velocity(torch.tensor([[170.0], [-170.0], [-150.0]]), fps=10.0).squeeze(1)
     tensor([200., 200., 200.])
     """
-    d = torch.remainder(torch.diff(x.double(), dim=0) + 180.0, 360.0) - 180.0
-    if len(d) == 0:
+    if len(x) < 2:
         return torch.zeros_like(x)
-    return (torch.cat([d[:1], (d[1:] + d[:-1]) / 2, d[-1:]]) * fps).to(x.dtype)
+    return (torch.gradient(_unwrap_degrees(x.double()), dim=0)[0] * fps).to(x.dtype)
 
 
 def _detrend(x: torch.Tensor, window: int) -> torch.Tensor:
@@ -413,8 +412,7 @@ def _detrend(x: torch.Tensor, window: int) -> torch.Tensor:
     >>> _detrend(torch.tensor([[0.0], [1.0], [2.0], [3.0], [10.0]]), 3).squeeze(1)
     tensor([-0.5000,  0.0000,  0.0000, -2.0000,  3.5000])
     """
-    d = torch.remainder(torch.diff(x.double(), dim=0) + 180.0, 360.0) - 180.0
-    u = torch.cat([x[:1].double(), x[:1].double() + torch.cumsum(d, 0)])
+    u = _unwrap_degrees(x.double())
     c = torch.cat([u.new_zeros(1, u.shape[1]), torch.cumsum(u, 0)])
     t = torch.arange(len(u))
     lo, hi = (t - window // 2).clamp(min=0), (t + (window - 1) // 2 + 1).clamp(max=len(u))

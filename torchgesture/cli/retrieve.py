@@ -167,16 +167,17 @@ def run(args) -> int:
         if directory:
             write_detections(directory, detections, format=fmt)
     contrast = bool(retriever.contrast and retriever.contrast_labels_)
+    warp = float(retriever.aligner_.warp_weight)
     if args.summary:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
-                   "warp_weight": float(getattr(retriever.aligner_, "warp_weight", 1.0)),
+                   "warp_weight": warp,
                    "velocity": retriever.velocity, "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
-          f"warp weight {getattr(retriever.aligner_, 'warp_weight', 1.0):g}; contrast {'on' if contrast else 'off'}; "
+          f"warp weight {warp:g}; contrast {'on' if contrast else 'off'}; "
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0

@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..dtak import adaptive_sigma, cdist_dtak, multiscale_dtak
+from ..dtak import _check_warp, adaptive_sigma, cdist_dtak, multiscale_dtak
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..retrieval import loo_scores
@@ -466,10 +466,8 @@ class EncodedAligner(nn.Module):
             raise ValueError(f"encoder must be a FrameEncoder, got {type(encoder).__name__}")
         if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be a positive number, got {sigma!r}")
-        if not 0.0 <= warp_weight <= 1.0:
-            raise ValueError(f"warp_weight must lie in [0, 1], got {warp_weight!r}")
         self.encoder, self.sigma, self.backend = encoder.eval(), float(sigma), backend
-        self.warp_weight = float(warp_weight)
+        self.warp_weight = _check_warp(warp_weight)
 
     @torch.no_grad()
     def encode(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
