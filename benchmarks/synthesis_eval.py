@@ -29,11 +29,15 @@ the default slerp smoothing (0.03 s). An ablation of the DBN (shared vs exclusiv
 Viterbi, MMSE or a posterior sample; smoothing 0.1 vs 0.03 s; speech stream weight 1 or 0.3)
 runs the same fidelity test on the BEAT2 speech. A *ceiling* runs the detectors over the planted
 gestures of the training sessions back to back: the detections per minute of real gestures,
-and the ratio a generator of nothing but real gestures would reach. Seeds are fixed (corpus,
-k-means, Lightning). Writes section ``synthesis`` of docs/results.md and two figures
-(``synthesis_fidelity.png``, ``synthesis_trajectories.png``).
+and the ratio a generator of nothing but real gestures would reach. *Over corpus seeds*
+(``--seeds``, default 0-7): the fidelity test of the DBN variants of :data:`VARIANTS` (shared,
+exclusive states, left-to-right chains, speech weight, minimum durations) on a new corpus,
+retrieval and DBN per seed, and how many of the (seed, gesture) goals each meets. Seeds are
+fixed (corpus, k-means, Lightning). Writes section ``synthesis`` of docs/results.md and two
+figures (``synthesis_fidelity.png``, ``synthesis_trajectories.png``).
 
-    python benchmarks/synthesis_eval.py            # the full run (about 6 min on 2 busy cores)
+    python benchmarks/synthesis_eval.py            # the full run (about 10 min on 2 busy cores)
+    python benchmarks/synthesis_eval.py --seeds 0,1,2,3 --no-write   # fewer seeds, print only
     python benchmarks/synthesis_eval.py --quick    # tiny corpus, few iterations: a smoke run
                                                    # (writes WORK/synthesis.md, not the docs)
 """
@@ -70,6 +74,24 @@ GENERATORS = ("DBN (Viterbi)", "DBN (MMSE)", "GRU")
 #: stream weight); the last two down-weight the speech (``synthesize(speech_weight=)``).
 ABLATION = (tuple((e, m, tau, 1.0) for e in (0, 4) for m in ("viterbi", "mmse", "sample") for tau in (0.1, 0.03))
             + ((0, "viterbi", 0.03, 0.3), (4, "viterbi", 0.03, 0.3)))
+#: DBN variants compared over corpus seeds: (name, model options, synthesize options). Model
+#: options: ``exclusive`` states per gesture and ``shared`` states (an int, or ``{region: int}``;
+#: without ``shared`` the model has ``Config.n_states`` states in all), the rest go to
+#: :class:`~torchgesture.dbn.ConstrainedDBN`.
+E4 = {"exclusive": 4, "shared": {"head": 8, "hands": 4}}  # 16 states in all, as the paper's
+SPLIT = {"exclusive": {"head": 6, "hands": 4}, "shared": {"head": 4, "hands": 16}}
+VARIANTS = (
+    ("16 shared (default)", {"shared": 16}, {}),
+    ("16 shared, speech weight 0.3", {"shared": 16}, {"speech_weight": 0.3}),
+    ("exclusive 4 + 8 / 4 shared", E4, {}),
+    ("exclusive 4 + 8 / 4 shared, speech weight 0.3", E4, {"speech_weight": 0.3}),
+    ("chain 4 + 8 / 4 shared", E4 | {"left_to_right": True}, {}),
+    ("exclusive 6 / 4 + 4 / 16 shared", SPLIT, {}),
+    ("chain 6 / 4 + 4 / 16 shared", SPLIT | {"left_to_right": True}, {}),
+    ("chain 6 / 4 + 4 / 16 shared, time segmentation", SPLIT | {"left_to_right": True, "segmentation": "time"}, {}),
+    ("chain 6 / 4 + 4 / 16 shared, speech weight 0.3", SPLIT | {"left_to_right": True}, {"speech_weight": 0.3}),
+    ("chain 6 / 4 + 4 / 16 shared, min duration 0.5", SPLIT | {"left_to_right": True}, {"min_duration": 0.5}),
+)
 
 
 @dataclasses.dataclass
@@ -87,6 +109,7 @@ class Config:
     gru_epochs: int = 100
     seconds: float = 0.0          # crop each driving recording to this many seconds (0: whole)
     velocity_head: bool = False   # head detectors on angles + frame velocities (label-quality check)
+    seeds: tuple[int, ...] = ()   # corpus seeds of the VARIANTS comparison (empty: none)
     progress: bool = True
 
     @classmethod
@@ -283,18 +306,8 @@ def ablation(models: dict, detections: dict, speech: list[Speech], train_session
              work: Path) -> list[dict]:
     """:func:`fidelity` of the DBN variants of :data:`ABLATION` (a DBN with ``cfg.exclusive``
     exclusive states per gesture is trained for the exclusive ones)."""
-    from torchgesture.dbn import ConstrainedDBN
-
-    exclusive = {}
-    for region, gestures in GESTURES.items():
-        m = models[region]
-        speech_runs, motion, constraint = m["data"].runs(train_sessions)
-        norm = m["DBN"].motion_norm
-        exclusive[region] = ConstrainedDBN(
-            n_states=cfg.n_states, n_constraints=len(m["data"].labels), seed=cfg.seed, max_iter=cfg.dbn_iter,
-            region=region, constraint_labels=m["data"].labels, fps=m["data"].fps, motion_norm=norm,
-            exclusive_states={g: cfg.exclusive for g in gestures}).fit(speech_runs, [norm.transform(x) for x in motion],
-                                                                         constraint)
+    exclusive = {region: fit_dbn(models[region]["data"], train_sessions, cfg, norm=models[region]["DBN"].motion_norm,
+                                 exclusive=cfg.exclusive) for region in GESTURES}
     generators = {}
     for e, method, tau, w in ABLATION:
         name = f"{'exclusive' if e else 'shared'} states, {method}, τ = {tau:g} s" + (f", speech weight {w:g}" if w != 1 else "")
@@ -303,6 +316,89 @@ def ablation(models: dict, detections: dict, speech: list[Speech], train_session
                      d.synthesize(s, c, speaking=sp, method=mth, smoothing=t, speech_weight=w))
             for region in GESTURES}
     return fidelity(models, detections, speech, work, "ablation", cfg.progress, generators)
+
+
+def fit_dbn(data, train_sessions: list[str], cfg: Config, norm=None, exclusive: int = 0, shared: int | None = None,
+            **options):
+    """The DBN of one region on the speaking runs of ``train_sessions`` (motion z-normalised by
+    ``norm``, fitted here when ``None``): ``exclusive`` states for each gesture and ``shared``
+    states (``None``: ``cfg.n_states`` in all); other options go to
+    :class:`~torchgesture.dbn.ConstrainedDBN`."""
+    from torchgesture.dbn import ConstrainedDBN
+    from torchgesture.features import ZNorm
+
+    speech, motion, constraint = data.runs(train_sessions)
+    norm = norm or ZNorm().fit(motion)
+    gestures = [g for g in data.labels if g != "none"]
+    n_states = cfg.n_states if shared is None else shared + exclusive * len(gestures)
+    return ConstrainedDBN(n_states=n_states, n_constraints=len(data.labels), seed=cfg.seed, max_iter=cfg.dbn_iter,
+                          region=data.region, constraint_labels=data.labels, fps=data.fps, motion_norm=norm,
+                          exclusive_states={g: exclusive for g in gestures} if exclusive else None,
+                          **options).fit(speech, [norm.transform(m) for m in motion], constraint)
+
+
+def variant_rows(corpus: Path, detections: dict, train_sessions: list[str], speech: list[Speech], cfg: Config,
+                 work: Path, variants=VARIANTS) -> list[dict]:
+    """:func:`fidelity` of every DBN variant on one corpus (its retrieved gestures) and the driving
+    ``speech``: one DBN per region and distinct model options, each synthesized with its options."""
+    from torchgesture.generators import training_sequences
+
+    spans = [s for _, found in detections.values() for s in found]
+    data = {region: training_sequences(corpus, spans, region, labels=gestures, progress=False)
+            for region, gestures in GESTURES.items()}
+    fitted, generators = {}, {}
+    for name, model_options, synth_options in variants:
+        key = repr(sorted(model_options.items()))
+        if key not in fitted:
+            fitted[key] = {region: fit_dbn(data[region], train_sessions, cfg,
+                                           **{k: v[region] if isinstance(v, dict) else v for k, v in model_options.items()})
+                           for region in GESTURES}
+        generators[name] = {region: (lambda s, c, sp, d=fitted[key][region], o=synth_options:
+                                     d.synthesize(s, c, speaking=sp, **o)) for region in GESTURES}
+    return fidelity({region: {"data": data[region]} for region in GESTURES}, detections, speech, work,
+                    f"variants_{cfg.seed}", cfg.progress, generators)
+
+
+def seed_comparison(res: dict, cfg: Config, work: Path, variants=VARIANTS) -> dict[int, list[dict]]:
+    """``{seed: variant rows}`` over ``cfg.seeds``: the run's own corpus and detections for its
+    seed; for every other seed a new corpus (same sizes), retrieval and DBNs, as stages 1-3."""
+    out = {}
+    for seed in cfg.seeds:
+        t0 = time.perf_counter()
+        if seed == cfg.seed:
+            corpus, detections, train_sessions = res["corpus"], res["detections_found"], res["train"]
+        else:
+            scfg = dataclasses.replace(cfg, seed=seed)
+            corpus = make(work / f"corpus_seed{seed}", scfg)
+            _, sessions, search = splits(corpus)
+            heldout = search[-cfg.holdout:] if cfg.holdout else []
+            train_sessions = [n for n in sessions if n not in heldout]
+            detections = retrieve_all(corpus, cfg.progress, cfg.velocity_head)
+        out[seed] = variant_rows(corpus, detections, train_sessions, res["speech"], dataclasses.replace(cfg, seed=seed),
+                                 work, variants)
+        log(f"seed {seed}: {len(variants)} variants ({time.perf_counter() - t0:.0f} s)")
+    return out
+
+
+def goals_met(rows: list[dict], gen: str) -> dict[str, bool]:
+    """Per gesture: does ``gen`` reach the issue's ratio (``∞``, detections only with the constraint, counts)?"""
+    return {g: ratio(rows, gen, g) >= GOALS[g] for g in GOALS}
+
+
+def seed_table(by_seed: dict[int, list[dict]]) -> str:
+    """Ratios per seed of every variant, the seeds that meet each goal, and the goals met in all."""
+    seeds = sorted(by_seed)
+    gens = list(dict.fromkeys(r["generator"] for rows in by_seed.values() for r in rows))
+    lines = ["| variant | " + " | ".join(f"{g} (≥ {GOALS[g]:g})" for g in GOALS) + f" | goals met (of {len(seeds) * len(GOALS)}) |",
+             "|---|" + "---:|" * (len(GOALS) + 1)]
+    for gen in gens:
+        cells, total = [], 0
+        for g in GOALS:
+            met = sum(goals_met(by_seed[s], gen)[g] for s in seeds)
+            total += met
+            cells.append(" / ".join(_fmt_ratio(ratio(by_seed[s], gen, g)) for s in seeds) + f" ({met}/{len(seeds)})")
+        lines.append(f"| {gen} | " + " | ".join(cells) + f" | {total} |")
+    return "\n".join(lines)
 
 
 def ceiling(corpus: Path, detections: dict, models: dict, sessions: list[str], work: Path) -> dict[str, tuple[int, int, float]]:
@@ -585,11 +681,17 @@ def run(cfg: Config, work: Path, data_dir: Path, wavs: list[Path] | None = None,
             sp = data.speaking[data.sessions.index(d.session)]
             in_speech += bool(sp[min(round(0.5 * (d.start + d.end) * fps), sp.shape[0] - 1)])
         recorded_rate[g] = (in_speech, minutes)
-    return {"config": cfg, "corpus": corpus, "sessions": sessions, "train": train_sessions, "heldout": heldout,
-            "split": split, "detections": {g: len(f) for g, (_, f) in detections.items()},
+    res = {"config": cfg, "corpus": corpus, "sessions": sessions, "train": train_sessions, "heldout": heldout,
+            "split": split, "detections": {g: len(f) for g, (_, f) in detections.items()}, "detections_found": detections,
             "thresholds": {g: (r.decision_threshold, r.default_threshold_) for g, (r, _) in detections.items()},
             "recorded_rate": recorded_rate, "models": models, "speech": speech, "beat2": beat2_rows,
-            "heldout_fidelity": synth_rows, "ablation": ablation_rows, "ceiling": top, "plausibility": plaus, "seconds": time.perf_counter() - began}
+            "heldout_fidelity": synth_rows, "ablation": ablation_rows, "ceiling": top, "plausibility": plaus}
+    if cfg.seeds:
+        t0 = stage(f"DBN variants over corpus seeds {', '.join(map(str, cfg.seeds))}")
+        res["seed_rows"] = seed_comparison(res, cfg, work)
+        log(f"({time.perf_counter() - t0:.0f} s)")
+    res["seconds"] = time.perf_counter() - began
+    return res
 
 
 def markdown(res: dict, figs: tuple[str, str] | None) -> str:
@@ -644,6 +746,18 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
             "Ratio of detections/min with the constraint to without (counts with/without), BEAT2 speech, "
             f"cross-validated threshold; exclusive: {cfg.exclusive} states reserved for each gesture "
             "(Sadoughi & Busso 2019), the rest shared.", "", ablation_table(res["ablation"]), ""]
+    if res.get("seed_rows"):
+        seeds = sorted(res["seed_rows"])
+        out += ["### DBN variants over corpus seeds", "",
+                f"Each variant is trained on the retrieved gestures of corpus seeds {', '.join(map(str, seeds))} (a new "
+                "corpus, retrieval and DBN per seed, the sizes above) and drives the same BEAT2 speech. Each cell: the "
+                f"ratio for seed {' / '.join(map(str, seeds))}, then how many seeds meet the goal; ∞: the unconstrained "
+                "motion had no detection, -: no detection either way. *exclusive a / b + c / d shared*: a states "
+                "reserved for each head gesture and b for each hand gesture, c head and d hand states shared (one number: "
+                "both regions); *chain*: the exclusive states of each gesture a left-to-right chain (`left_to_right=True`), "
+                "initialised by equal arcs of the oscillation phase (or of time, *time segmentation*); *min duration f*: "
+                "`synthesize(min_duration=f)`; *speech weight w*: `synthesize(speech_weight=w)`.", "",
+                seed_table(res["seed_rows"]), ""]
     if figs:
         out += [f"![detections per minute]({figs[0]})", "", f"![trajectories]({figs[1]})", ""]
     if res["plausibility"]:
@@ -663,6 +777,9 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="4-minute corpus, few iterations, 20 s of speech per recording")
     p.add_argument("--minutes", type=float, default=None, help="synthetic corpus length (default 12, quick 4)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default=None,
+                   help="comma-separated corpus seeds of the DBN variants comparison (default 0-7; quick: none; "
+                        "'' for none)")
     p.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one)")
     p.add_argument("--corpus", type=Path, default=None, help="use this synthetic corpus instead of making one")
     p.add_argument("--data", type=Path, default=Path(os.environ.get("TORCHGESTURE_DATA", ROOT.parent / "shared" / "data")),
@@ -674,8 +791,10 @@ def main(argv=None) -> dict:
                    help="head detectors on angles + frame velocities: the label-quality check of docs/dbn.md "
                         "(prints only, writes no docs)")
     args = p.parse_args(argv)
+    seeds = ("" if args.quick else "0,1,2,3,4,5,6,7") if args.seeds is None else args.seeds
     cfg = (Config.quick if args.quick else Config)(seed=args.seed, progress=not args.quiet,
                                                     velocity_head=args.velocity_head,
+                                                    seeds=tuple(int(x) for x in seeds.split(",") if x.strip()),
                                                     **({"minutes": args.minutes} if args.minutes else {}))
     torch.manual_seed(args.seed)
     data_dir = args.data / "beat2-sample"

@@ -14,6 +14,7 @@ from torchgesture.dbn import (
     DEFAULT_SMOOTHING,
     ConstrainedDBN,
     SlerpSmooth,
+    expand_durations,
     forward_backward,
     gaussian_log_prob,
     sample_paths,
@@ -376,6 +377,134 @@ def test_structural_zeros_stay_zero():
         ConstrainedDBN(n_states=4, n_constraints=2, exclusive_states={0: 3, 1: 2})
 
 
+def test_left_to_right_chain_structure_is_kept_by_em():
+    s, m, c = planted(8, seed=4, T=60)
+    c = [torch.where(torch.arange(60) < 30, x, 2 - x) for x in c]  # all three values, switching mid-sequence
+    model = ConstrainedDBN(n_states=7, n_constraints=3, max_iter=10, exclusive_states={"nod": 3},
+                           left_to_right=True, constraint_labels=["none", "nod", "shake"]).fit(s, m, c)
+    assert model.n_iter_ > 1
+    A, chain, outside = model.transition_[1], [4, 5, 6], [0, 1, 2, 3]
+    assert (model.prior_[1, 5:] == 0).all() and model.prior_[1, 4] > 0  # entered at its first state
+    assert (A[outside][:, 5:] == 0).all() and (A[outside, 4] > 0).all()
+    for k in range(2):  # inside: stay or advance
+        i = chain[k]
+        assert A[i, i] > 0 and A[i, chain[k + 1]] > 0
+        assert float(A[i].sum()) == pytest.approx(float(A[i, i] + A[i, chain[k + 1]]), abs=1e-12)
+    assert A[6, 5] == 0 and A[6, 4] > 0 and A[6, outside].sum() > 0  # the last: restart or exit
+    assert (model.transition_[[0, 2]][:, :, chain] == 0).all()  # other constraints never enter it
+    torch.testing.assert_close(model.transition_.sum(-1), torch.ones(3, 7, dtype=torch.float64))
+    with pytest.raises(ValueError, match="left_to_right needs exclusive_states"):
+        ConstrainedDBN(n_states=4, n_constraints=2, left_to_right=True)
+
+
+def test_left_to_right_init_is_a_uniform_segmentation():
+    """Every run of the chained constraint is cut into K equal phases in time: phase k's frames
+    are state k's (k-means only for the shared states)."""
+    rng = np.random.default_rng(0)
+    K, speech, motion, constraint, phases = 3, [], [], [], []
+    for n_run in (12, 9, 15):  # runs of 'nod' inside 'none'
+        T = n_run + 10
+        speech.append(torch.from_numpy(rng.standard_normal((T, DS))))
+        motion.append(torch.from_numpy(rng.standard_normal((T, DM))))
+        c = torch.zeros(T, dtype=torch.long)
+        c[5:5 + n_run] = 1
+        constraint.append(c)
+        ph = torch.full((T,), -1)
+        ph[5:5 + n_run] = torch.arange(n_run) * K // n_run
+        phases.append(ph)
+    model = ConstrainedDBN(n_states=2 + K, n_constraints=2, max_iter=0, exclusive_states={1: K},
+                           left_to_right=True, segmentation="time").fit(speech, motion, constraint)
+    ph, X = torch.cat(phases), torch.cat(motion)
+    for k in range(K):
+        torch.testing.assert_close(model.motion_mean_[2 + k], X[ph == k].mean(0))
+    # counts of the segmentation: phase k lasts n/K frames, so k -> k stays (n/K - 1) times per run
+    stays = sum(n // K - 1 for n in (12, 9, 15)) + 1  # + the add-one smoothing
+    torch.testing.assert_close(model.transition_[1, 2, 2], torch.tensor(stays / (stays + 3 + 1), dtype=torch.float64))
+
+
+def test_phase_segmentation_keeps_the_swing_that_time_segmentation_averages_away():
+    """Runs of a swing of 1-3 cycles starting either way: equal arcs of the oscillation phase give
+    chain states at the peaks and troughs of the swing; equal intervals of time average it away."""
+    rng = np.random.default_rng(0)
+    speech, motion, constraint = [], [], []
+    for i in range(12):
+        cycles, period, sign = 1 + i % 3, int(rng.integers(10, 16)), (-1) ** i
+        n = cycles * period
+        t = torch.arange(n, dtype=torch.float64)
+        m = torch.from_numpy(rng.standard_normal((n + 20, DM)) * 0.1)
+        m[10:10 + n, 0] += 10 * sign * torch.sin(2 * math.pi * t / period)
+        c = torch.zeros(n + 20, dtype=torch.long)
+        c[10:10 + n] = 1
+        speech.append(torch.from_numpy(rng.standard_normal((n + 20, DS))))
+        motion.append(m)
+        constraint.append(c)
+    swing = {}
+    for seg in ("phase", "time"):
+        model = ConstrainedDBN(n_states=6, n_constraints=2, max_iter=0, exclusive_states={1: 4}, left_to_right=True,
+                               segmentation=seg).fit(speech, motion, constraint)
+        swing[seg] = model.motion_mean_[2:, 0]
+    a = swing["phase"]
+    assert a.abs().min() > 4  # every phase state sits well out on the swing (amplitude 10)
+    assert a[0] * a[3] > 0 and a[1] * a[2] > 0 and a[0] * a[1] < 0  # quarter cycles: +, -, -, + (or the reverse)
+    assert swing["time"].abs().max() < 3  # cycles and directions differ between runs: the swing averages out
+    with pytest.raises(ValueError, match="segmentation"):
+        ConstrainedDBN(n_states=4, n_constraints=2, segmentation="space")
+
+
+def test_expand_durations_keeps_the_mean_stay():
+    rng = np.random.default_rng(1)
+    prior = torch.from_numpy(rng.dirichlet(np.ones(3), size=2))
+    A = torch.from_numpy(rng.dirichlet(np.ones(3), size=(2, 3)))
+    A[:, 1, 1] = 0.9  # a slow state: mean stay 10 frames
+    A[:, 1] /= A[:, 1].sum(-1, keepdim=True)
+    same = expand_durations(prior, A, torch.ones(3, dtype=torch.long))
+    assert torch.equal(same[0], prior) and torch.equal(same[1], A) and same[2].tolist() == [0, 1, 2]
+    p, T, states = expand_durations(prior, A, torch.tensor([1, 4, 2]))
+    assert states.tolist() == [0, 1, 1, 1, 1, 2, 2]
+    torch.testing.assert_close(T.sum(-1), torch.ones(2, 7, dtype=torch.float64))
+    assert (p[:, [2, 3, 4, 6]] == 0).all()  # entered at the first sub-state only
+    for g in range(2):
+        for first, last, s in ((1, 4, 1), (5, 6, 2)):
+            assert all(T[g, k, k + 1] == 1 for k in range(first, last))  # forced steps
+            mean = (last - first) + 1 / (1 - T[g, last, last])
+            if 1 / (1 - A[g, s, s]) >= last - first + 1:
+                torch.testing.assert_close(mean, 1 / (1 - A[g, s, s]))
+            else:  # the learned mean is below the minimum: exactly the minimum
+                assert T[g, last, last] == 0
+    with pytest.raises(ValueError, match="min_frames"):
+        expand_durations(prior, A, torch.tensor([1, 0, 1]))
+
+
+def test_min_duration_makes_the_path_hold_the_chain_states():
+    # speech alternates every frame between chain states 1 and 2; each state's mean stay is 5
+    # frames: without durations Viterbi alternates 1, 2, 1, 2; with min_duration 0.6 it holds each >= 3
+    m = ConstrainedDBN(n_states=3, n_constraints=2, reg_covar=0.0, exclusive_states={1: 2}, left_to_right=True)
+    m.prior_ = torch.tensor([[1.0, 0, 0], [0.5, 0.5, 0]], dtype=torch.float64)
+    m.transition_ = torch.tensor([[[1.0, 0, 0]] * 3, [[0.2, 0.8, 0], [0, 0.8, 0.2], [0.1, 0.1, 0.8]]], dtype=torch.float64)
+    m.speech_mean_ = torch.zeros(3, DS, dtype=torch.float64)
+    m.speech_mean_[1, 0], m.speech_mean_[2, 0], m.speech_mean_[0, 0] = 2.0, -2.0, 8.0
+    m.speech_cov_ = torch.eye(DS, dtype=torch.float64).expand(3, DS, DS).clone()
+    m.motion_mean_ = torch.arange(3, dtype=torch.float64)[:, None].expand(3, DM).clone()
+    m.motion_cov_ = torch.eye(DM, dtype=torch.float64).expand(3, DM, DM).clone()
+    m.mean_posture_ = torch.zeros(DM, dtype=torch.float64)
+    speech = torch.zeros(40, DS)
+    speech[:, 0] = torch.tensor([2.0, -2.0]).repeat(20)
+
+    def runs(path):
+        edges = [0, *(torch.nonzero(torch.diff(path)).flatten() + 1).tolist(), len(path)]
+        return [b - a for a, b in itertools.pairwise(edges)]
+
+    free = m.synthesize(speech, 1, smoothing=0)[:, 0].round().long()
+    held = m.synthesize(speech, 1, smoothing=0, min_duration=0.6)[:, 0].round().long()
+    assert set(free.tolist()) == {1, 2} and max(runs(free)) == 1
+    assert set(held.tolist()) <= {1, 2} and min(runs(held)[:-1]) >= 3  # the last run may be cut by the end
+    assert torch.equal(m.synthesize(speech, 1, smoothing=0, min_duration=0.0), m.synthesize(speech, 1, smoothing=0))
+    for method in ("mmse", "sample"):  # every method decodes the expanded model
+        assert m.synthesize(speech, 1, smoothing=0, method=method, min_duration=0.6).shape == (40, DM)
+    with pytest.raises(ValueError, match="min_duration"):
+        m.synthesize(speech, 1, min_duration=-1.0)
+
+
 # ------------------------------------------------------------------------------------ synthesis
 def test_synthesize_speaking_mask_and_outputs(planted_model):
     model, (s, _, c) = planted_model
@@ -492,6 +621,15 @@ def test_closest_euler_is_the_same_rotation():
 
 
 # ------------------------------------------------------------------------------- persistence
+def test_save_load_keeps_the_chain(tmp_path):
+    s, m, c = planted(4, seed=2, T=40)
+    model = ConstrainedDBN(n_states=5, n_constraints=2, max_iter=3, exclusive_states={1: 2}, left_to_right=True).fit(s, m, c)
+    model.save(tmp_path / "chain.pt")
+    back = ConstrainedDBN.load(tmp_path / "chain.pt")
+    assert back.left_to_right and back.exclusive_states == {1: 2}
+    assert torch.equal(back.synthesize(s[0], 1, min_duration=0.5, smoothing=0), model.synthesize(s[0], 1, min_duration=0.5, smoothing=0))
+
+
 def test_save_load_round_trip(planted_model, tmp_path):
     model, (s, m, c) = planted_model
     model = copy.deepcopy(model)

@@ -1,6 +1,7 @@
 """The pieces of benchmarks/synthesis_eval.py on a tiny corpus: structure and sanity, not the goals."""
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
 import sys
@@ -101,3 +102,21 @@ def test_plausibility_and_report(se, result):
     clips = res["models"]["head"]["clips"]["GRU"]
     speech = res["speech"][0].name
     assert not torch.equal(clips[f"none__{speech}"], clips[f"nod__{speech}"])
+
+
+def test_seed_comparison_counts_the_goals_met(se, result):
+    res, tmp = result
+    cfg = dataclasses.replace(res["config"], seeds=(res["config"].seed,))
+    variants = (("3 shared", {"shared": 3}, {}), ("chain", {"exclusive": 1, "shared": 2, "left_to_right": True}, {"min_duration": 0.5}))
+    by_seed = se.seed_comparison(res, cfg, tmp / "seeds", variants)
+    rows = by_seed[cfg.seed]
+    assert len(rows) == sum(len(gs) * (len(gs) + 1) for gs in se.GESTURES.values()) * len(variants)
+    table = se.seed_table(by_seed).splitlines()
+    assert len(table) == 2 + len(variants)
+    for line, (name, _, _) in zip(table[2:], variants):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        met = [se.ratio(rows, name, g) >= se.GOALS[g] for g in se.GOALS]
+        assert cells[0] == name and int(cells[-1]) == sum(met)
+        assert [c.endswith(f"({int(m)}/1)") for c, m in zip(cells[1:-1], met)] == [True] * len(se.GOALS)
+    text = se.markdown(dict(res, seed_rows=by_seed), None)
+    assert "### DBN variants over corpus seeds" in text and "| chain |" in text

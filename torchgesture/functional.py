@@ -27,7 +27,7 @@ _EXPORTS = {
     "soft_dtak": ".soft_dtak", "soft_cdist_dtak": ".soft_dtak", "soft_dtak_from_kernel": ".soft_dtak",
     "prosody_features": ".speech", "prosody_from_file": ".speech",
     "forward_backward": ".dbn", "viterbi": ".dbn", "sample_paths": ".dbn", "gaussian_log_prob": ".dbn",
-    "slerp_smooth": ".dbn",
+    "slerp_smooth": ".dbn", "expand_durations": ".dbn",
     "canonical_correlation": ".evaluate_synthesis", "velocity_statistics": ".evaluate_synthesis",
     "gesture_distribution": ".analysis", "association_test": ".analysis", "benjamini_hochberg": ".analysis",
 }
@@ -37,6 +37,7 @@ __getattr__, __dir__ = lazy_exports("torchgesture", _EXPORTS, globals())
 if TYPE_CHECKING:
     from .analysis import association_test, benjamini_hochberg, gesture_distribution  # noqa: F401
     from .dbn import (  # noqa: F401
+        expand_durations,
         forward_backward,
         gaussian_log_prob,
         sample_paths,

@@ -5,6 +5,7 @@ from .inference import (
            DEFAULT_SMOOTHING,
            ForwardBackward,
            SlerpSmooth,
+           expand_durations,
            forward_backward,
            gaussian_log_prob,
            sample_paths,
@@ -13,5 +14,5 @@ from .inference import (
 )
 from .model import ConstrainedDBN
 
-__all__ = ["DEFAULT_SMOOTHING", "ConstrainedDBN", "ForwardBackward", "SlerpSmooth", "forward_backward", "gaussian_log_prob",
+__all__ = ["DEFAULT_SMOOTHING", "ConstrainedDBN", "ForwardBackward", "SlerpSmooth", "expand_durations", "forward_backward", "gaussian_log_prob",
            "sample_paths", "slerp_smooth", "viterbi"]

@@ -30,7 +30,7 @@ from ..rotations import (
     quaternion_to_matrix,
 )
 
-__all__ = ["DEFAULT_SMOOTHING", "ForwardBackward", "SlerpSmooth", "forward_backward", "gaussian_log_prob", "quadratic_features", "quadratic_weights", "sample_paths", "slerp_smooth", "viterbi"]
+__all__ = ["DEFAULT_SMOOTHING", "ForwardBackward", "SlerpSmooth", "expand_durations", "forward_backward", "gaussian_log_prob", "quadratic_features", "quadratic_weights", "sample_paths", "slerp_smooth", "viterbi"]
 
 #: Default slerp time constant (s) of synthesized motion. The zero-phase filter passes a
 #: fraction ``1 / (1 + (2 pi f tau)^2)`` of the amplitude at ``f`` Hz; the paper's gestures
@@ -450,6 +450,65 @@ def _forward_torch(log_b, g, prior, transition):
         a = torch.einsum("bi,bij->bj", alpha[:, t - 1], transition[g[:, t]]) * b[:, t]
         alpha[:, t] = a / a.sum(-1, keepdim=True)
     return alpha
+
+
+def expand_durations(prior: torch.Tensor, transition: torch.Tensor,
+                     min_frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Expand states into chains of sub-states that share one emission, so that state ``s`` is
+    held for at least ``min_frames[s]`` frames (the HMM-synthesis way of imposing durations).
+
+    State ``s`` becomes ``d = min_frames[s]`` sub-states: the first ``d - 1`` must advance, the
+    last holds the self-transition and the outgoing transitions. The self-transition of the last
+    one is lowered so that the **mean** stay under each constraint is still the learned
+    ``1 / (1 - A[g, s, s])`` (zero when ``d`` exceeds it), and the exits are rescaled to keep the
+    row normalised: the duration keeps its mean and loses the short stays.
+
+    Args:
+        prior: ``(G, S)``; transition: ``(G, S, S)`` (as :func:`forward_backward`).
+        min_frames: ``(S,)`` integers ``>= 1`` (1 leaves a state as it is).
+
+    Returns:
+        ``(prior (G, S'), transition (G, S', S'), states (S',))`` with ``S' = sum(min_frames)``;
+        ``states[k]`` is the original state of sub-state ``k`` (index emissions with it; map a
+        decoded path back with ``states[path]``).
+
+    >>> A = torch.tensor([[[0.8, 0.2], [0.5, 0.5]]], dtype=torch.float64)
+    >>> p, T, states = expand_durations(torch.tensor([[1.0, 0.0]], dtype=torch.float64), A, torch.tensor([3, 1]))
+    >>> states.tolist(), T[0, 0, 1].item(), T[0, 1, 2].item()  # state 0: 3 sub-states, 2 forced steps
+    ([0, 0, 0, 1], 1.0, 1.0)
+    >>> [round(x, 4) for x in T[0, 2].tolist()]  # mean stay 1/(1 - 0.8) = 5 = 2 + 1/(1 - 2/3)
+    [0.0, 0.0, 0.6667, 0.3333]
+    """
+    min_frames = torch.as_tensor(min_frames, dtype=torch.long)
+    G, S = prior.shape
+    if min_frames.shape != (S,) or bool((min_frames < 1).any()):
+        raise ValueError(f"min_frames must be ({S},) integers >= 1, got {min_frames.tolist()}")
+    prior, transition = prior.double(), transition.double()
+    first = torch.cumsum(min_frames, 0) - min_frames
+    last = first + min_frames - 1
+    n = int(min_frames.sum())
+    states = torch.repeat_interleave(torch.arange(S), min_frames)
+    new_prior = prior.new_zeros(G, n)
+    new_prior[:, first] = prior
+    new_T = transition.new_zeros(G, n, n)
+    inner = torch.nonzero(states[:-1] == states[1:]).flatten()  # sub-state k -> k + 1 inside a state
+    new_T[:, inner, inner + 1] = 1.0
+    stay = torch.diagonal(transition, dim1=-2, dim2=-1)  # (G, S)
+    d = min_frames.to(stay)
+    # the remaining stay after d - 1 forced frames has mean 1/(1 - a) - (d - 1); a geometric stay
+    # with that mean (>= 1) has self-transition 1 - 1/mean
+    rest = 1.0 / (1.0 - stay).clamp_min(1e-12) - (d - 1)
+    new_stay = torch.where(rest > 1.0, 1.0 - 1.0 / rest.clamp_min(1.0), torch.zeros_like(stay))
+    new_stay = torch.where((stay >= 1.0) | (d == 1), stay, new_stay)  # unexpanded and absorbing states keep theirs
+    scale = torch.where(stay < 1.0, (1.0 - new_stay) / (1.0 - stay).clamp_min(1e-300), torch.ones_like(stay))
+    exits = transition * scale[:, :, None]
+    exits = exits - torch.diag_embed(torch.diagonal(exits, dim1=-2, dim2=-1)) + torch.diag_embed(new_stay)
+    new_T[:, last[:, None], first[None, :]] = exits
+    # a state's own entry is its first sub-state only through the self-loop of the last one
+    fix = torch.nonzero(min_frames > 1).flatten()
+    new_T[:, last[fix], first[fix]] = 0.0
+    new_T[:, last[fix], last[fix]] = new_stay[:, fix]
+    return new_prior, new_T, states
 
 
 def _closest_euler(angles: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ See ``docs/dbn.md`` for the diagram, the EM and the synthesis.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 import warnings
@@ -24,6 +25,7 @@ from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
 from .inference import (
     DEFAULT_SMOOTHING,
+    expand_durations,
     forward_backward,
     quadratic_features,
     quadratic_weights,
@@ -38,6 +40,8 @@ _FORMAT = "torchgesture.ConstrainedDBN"
 _VERSION = 1
 #: A state with less than this many frames of posterior mass is re-seeded.
 _EMPTY = 1.0
+#: The longest minimum stay ``synthesize(min_duration=)`` imposes (frames; bounds the expansion).
+_MAX_MIN_FRAMES = 60
 _PARAMS = ("prior_", "transition_", "speech_mean_", "speech_cov_", "motion_mean_", "motion_cov_", "mean_posture_")
 
 
@@ -119,6 +123,11 @@ def _cov_update(total: torch.Tensor, square: torch.Tensor, weight: torch.Tensor,
     return shift, cov + reg * eye
 
 
+def _centred(x: torch.Tensor) -> torch.Tensor:
+    x = x.double()
+    return x - x.mean(0)
+
+
 def _cholesky(cov: torch.Tensor, what: str) -> torch.Tensor:
     L, info = torch.linalg.cholesky_ex(cov)
     if bool((info > 0).any()):
@@ -142,6 +151,20 @@ class ConstrainedDBN:
             label): they get zero prior and zero incoming transition probability under every other
             constraint, and EM keeps those zeros (Sadoughi & Busso 2019). The shared states come
             first, then each constraint's block in constraint order.
+        left_to_right: make each constraint's exclusive block a left-to-right chain of phases
+            (structural zeros that EM keeps): under its constraint, the block is entered at its
+            first state only (from any other state, or as the first frame), state ``k`` goes to
+            ``k`` or ``k + 1``, and only the last state leaves the chain, back to the first or to
+            the shared states. The initialisation cuts every run of the constraint's frames into
+            as many equal phases as the block has states (a flat start, as speech recognisers
+            initialise their phone models): phase ``k`` gives state ``k`` its mean, covariance
+            and counts (k-means only for the shared states). Measured in ``docs/dbn.md``: over 8
+            corpus seeds not clearly better than the exclusive states alone.
+        segmentation: the phases of that initialisation. ``"phase"`` (default): equal arcs of
+            the oscillation phase, the angle of (position, -velocity) of the run's motion along
+            the constraint's principal axis of motion, each standardised within the run, so
+            that a chain state starts as one part of a cycle however many cycles a run holds
+            and whichever way it starts; ``"time"``: equal intervals of each run's time.
         batch_frames: padded frames per forward–backward batch (memory ~ ``6 * 8 * S`` bytes each).
         device: where the EM runs (``None``: CPU); parameters are kept on the CPU in float64.
         verbose: show a tqdm progress bar.
@@ -168,7 +191,8 @@ class ConstrainedDBN:
 
     def __init__(self, n_states: int = 16, n_constraints: int = 3, covariance: str = "full", seed: int = 0, *,
                  max_iter: int = 100, tol: float = 1e-4, reg_covar: float = 1e-6,
-                 exclusive_states: dict | None = None, batch_frames: int = 1 << 19, device=None,
+                 exclusive_states: dict | None = None, left_to_right: bool = False, segmentation: str = "phase",
+                 batch_frames: int = 1 << 19, device=None,
                  verbose: bool = False, region: str | None = None, constraint_labels: Sequence[str] | None = None,
                  fps: float | None = None, motion_norm: ZNorm | None = None):
         if n_states < 1 or n_constraints < 1:
@@ -182,6 +206,10 @@ class ConstrainedDBN:
         self.n_states, self.n_constraints, self.covariance, self.seed = n_states, n_constraints, covariance, seed
         self.max_iter, self.tol, self.reg_covar = max_iter, tol, reg_covar
         self.exclusive_states = dict(exclusive_states or {})
+        self.left_to_right = bool(left_to_right)
+        if segmentation not in ("phase", "time"):
+            raise ValueError(f"segmentation must be 'phase' or 'time', got {segmentation!r}")
+        self.segmentation = segmentation
         self.batch_frames, self.device, self.verbose = batch_frames, device, verbose
         self.region = region
         self.constraint_labels = list(constraint_labels) if constraint_labels is not None else None
@@ -190,6 +218,8 @@ class ConstrainedDBN:
         self.summaries_: dict[str, torch.Tensor] | None = None
         self._n_reseeded = 0
         self._allowed()  # validate exclusive_states now
+        if self.left_to_right and not any(self._chains()):
+            raise ValueError("left_to_right needs exclusive_states: it orders each constraint's exclusive block")
 
     # ----------------------------------------------------------------- structure and input checks
     def _constraint_index(self, value) -> int:
@@ -222,6 +252,35 @@ class ConstrainedDBN:
             allowed[g, start:start + n] = True
             start += n
         return allowed
+
+    def _chains(self) -> list[list[int]]:
+        """Per constraint, its exclusive states in order (the chain when ``left_to_right``)."""
+        allowed = self._allowed()
+        shared = allowed.all(0)
+        return [torch.nonzero(allowed[g] & ~shared).flatten().tolist() for g in range(self.n_constraints)]
+
+    def _structure(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(prior mask (G, S), transition mask (G, S, S))``, bool: the entries that may be
+        non-zero (the exclusive blocks, and the chain order when ``left_to_right``)."""
+        allowed = self._allowed()
+        G, S = allowed.shape
+        prior = allowed.clone()
+        trans = allowed[:, None, :].expand(G, S, S).clone()
+        if self.left_to_right:
+            for g, chain in enumerate(self._chains()):
+                if not chain:
+                    continue
+                inside = torch.zeros(S, dtype=torch.bool)
+                inside[chain] = True
+                prior[g, chain[1:]] = False
+                rows = trans[g]
+                rows[~inside] &= ~inside  # from outside: into the chain at its first state only
+                rows[~inside, chain[0]] = True
+                for k, state in enumerate(chain[:-1]):  # inside: stay or advance
+                    rows[state] = False
+                    rows[state, state] = rows[state, chain[k + 1]] = True
+                rows[chain[-1], chain[1:-1]] = False  # the last: stay, restart, or exit
+        return prior, trans
 
     @property
     def fitted(self) -> bool:
@@ -315,7 +374,8 @@ class ConstrainedDBN:
         return torch.from_numpy(km.cluster_centers_).double()
 
     def _initialize(self, speech, motion, constraint) -> None:
-        """k-means on the z-scored ``[speech, motion]`` frames; per-cluster centred covariances;
+        """k-means on the z-scored ``[speech, motion]`` frames (with ``left_to_right``, the chain
+        states take the phases of a uniform segmentation instead); per-cluster centred covariances;
         transitions and priors from the cluster label sequences with add-one smoothing (so no
         allowed probability starts at zero, which EM could never undo)."""
         G, S = self.n_constraints, self.n_states
@@ -334,12 +394,15 @@ class ConstrainedDBN:
             centres[shared] = self._kmeans(Z, int(shared.sum()), rng)
         for g in range(G):
             own = allowed[g] & ~shared
-            if own.any():
+            if own.any() and not self.left_to_right:
                 frames = Z[g_all == g]
                 centres[own] = self._kmeans(frames if frames.shape[0] else Z, int(own.sum()), rng)
         dist = torch.cdist(Z, centres)
         dist[~allowed[g_all]] = math.inf
         labels = dist.argmin(1)
+        if self.left_to_right:
+            phase = self._flat_start(constraint, motion)
+            labels = torch.where(phase >= 0, phase, labels)
 
         global_cov = torch.cov(X.T, correction=0).reshape(D, D)
         means = centres * sd + mu
@@ -363,12 +426,40 @@ class ConstrainedDBN:
                 trans.index_put_((c[1:], lab[:-1], lab[1:]), torch.ones(c.shape[0] - 1, dtype=torch.float64), accumulate=True)
             start += c.shape[0]
         occ = torch.zeros(G, S, dtype=torch.float64).index_put_((g_all, labels), torch.ones(len(labels), dtype=torch.float64), accumulate=True)
-        A = allowed.double()
-        self.transition_ = _normalise_rows(trans + A[:, None, :], A[:, None, :])
-        self.prior_ = _normalise_rows(occ + A, A)
+        prior_mask, trans_mask = self._structure()
+        P, A = prior_mask.double(), trans_mask.double()
+        self.transition_ = _normalise_rows(trans + A, A)
+        self.prior_ = _normalise_rows(occ + P, P)
         self.speech_mean_, self.motion_mean_ = means[:, :ds].contiguous(), means[:, ds:].contiguous()
         self.speech_cov_, self.motion_cov_ = covs[:, :ds, :ds].contiguous(), covs[:, ds:, ds:].contiguous()
         self.mean_posture_ = X[:, ds:].mean(0)
+
+    def _flat_start(self, constraint, motion) -> torch.Tensor:
+        """``(N,)`` the chain state of every frame by uniform segmentation (-1 off the chains):
+        each run of a constraint with a chain is cut into ``len(chain)`` equal phases, of time or
+        of the oscillation phase (``segmentation``)."""
+        chains = self._chains()
+        runs = []  # (sequence, start, end, constraint) of every run on a chain
+        for i, c in enumerate(constraint):
+            bounds = [0, *(torch.nonzero(torch.diff(c)).flatten() + 1).tolist(), c.shape[0]]
+            runs += [(i, a, b, int(c[a])) for a, b in itertools.pairwise(bounds) if chains[int(c[a])]]
+        axis = {}
+        if self.segmentation == "phase":  # the principal axis of each constraint's motion about its runs' means
+            for g in {r[3] for r in runs}:
+                X = torch.cat([_centred(motion[i][a:b]) for i, a, b, h in runs if h == g])
+                axis[g] = torch.linalg.eigh(X.T @ X)[1][:, -1]
+        out = [torch.full_like(c, -1) for c in constraint]
+        for i, a, b, g in runs:
+            K, n = len(chains[g]), b - a
+            if g in axis and n >= 3:
+                y = _centred(motion[i][a:b]) @ axis[g]
+                v = torch.gradient(y)[0]
+                angle = torch.atan2(-v / v.std().clamp_min(1e-12), y / y.std().clamp_min(1e-12))
+                k = (torch.remainder(angle, 2 * math.pi) * (K / (2 * math.pi))).long().clamp(max=K - 1)
+            else:
+                k = K * torch.arange(n) // n
+            out[i][a:b] = torch.tensor(chains[g])[k]
+        return torch.cat(out)
 
     # ----------------------------------------------------------------------------------- EM
     def _emission(self, batch: _Batch, params: dict, with_motion: bool) -> torch.Tensor:
@@ -468,11 +559,11 @@ class ConstrainedDBN:
             raise RuntimeError("from_summaries() needs summarize() first")
         st = {k: v.detach().to("cpu", torch.float64) for k, v in self.summaries_.items()}
         self.summaries_ = None
-        allowed = self._allowed().double()
+        prior_mask, trans_mask = (m.double() for m in self._structure())
         occ = st["occupancy"]
         weight = occ.sum(0)
-        prior = _normalise_rows(st["start"], allowed, occ, occ.sum(0, keepdim=True), self.prior_)
-        transition = _normalise_rows(st["xi"], allowed[:, None, :], st["xi"].sum(0, keepdim=True), self.transition_)
+        prior = _normalise_rows(st["start"], prior_mask, occ, occ.sum(0, keepdim=True), self.prior_)
+        transition = _normalise_rows(st["xi"], trans_mask, st["xi"].sum(0, keepdim=True), self.transition_)
         diag = self.covariance == "diag"
         ds, cs = _cov_update(st["speech_sum"], st["speech_sq"], weight, self.reg_covar, diag)
         dm, cm = _cov_update(st["motion_sum"], st["motion_sq"], weight, self.reg_covar, diag)
@@ -489,13 +580,17 @@ class ConstrainedDBN:
         self._n_reseeded = self._reseed(weight)
 
     def _reseed(self, weight: torch.Tensor) -> int:
-        """Split heavy states into the empty ones; returns how many were re-seeded."""
+        """Split heavy states into the empty ones; returns how many were re-seeded. Chain states
+        (``left_to_right``) have a place in their chain and are neither split nor re-seeded."""
         allowed = self._allowed()
         weight = weight.clone()
+        fixed = torch.zeros(self.n_states, dtype=torch.bool)
+        if self.left_to_right:
+            fixed[[s for chain in self._chains() for s in chain]] = True
         count = 0
         for s in torch.nonzero(weight < _EMPTY).flatten().tolist():
-            same = (allowed == allowed[:, s:s + 1]).all(0) & (weight >= 2 * _EMPTY)
-            if not same.any():
+            same = (allowed == allowed[:, s:s + 1]).all(0) & (weight >= 2 * _EMPTY) & ~fixed
+            if fixed[s] or not same.any():
                 continue
             count += 1
             k = int(torch.where(same, weight, torch.full_like(weight, -1.0)).argmax())
@@ -575,7 +670,7 @@ class ConstrainedDBN:
     # ------------------------------------------------------------------------------ synthesis
     def synthesize(self, speech, constraint, speaking=None, method: str = "viterbi",
                    smoothing: float | None = None, fps: float | None = None, seed: int | None = None,
-                   speech_weight: float = 1.0):
+                   speech_weight: float = 1.0, min_duration: float = 0.0):
         """Motion from speech and the constraint (motion hidden).
 
         Each run of speaking frames is an independent sequence; the posterior over states given
@@ -598,6 +693,13 @@ class ConstrainedDBN:
         the synthesis, not the trained model; ``docs/dbn.md`` records what it does to the
         constraint fidelity (it does not reach the issue's goals).
 
+        ``min_duration = f > 0`` makes the decoded path stay in every exclusive state ``s`` of a
+        constraint ``g`` for at least ``d = floor(f / (1 - A[g, s, s]))`` frames, a fraction of the
+        learned mean stay (at most 60): each such state is expanded into ``d`` sub-states sharing
+        its emission (:func:`~torchgesture.dbn.expand_durations`, which keeps the mean stay), so
+        a path that enters a gesture's chain (``left_to_right``) must traverse it (it did not
+        raise the constraint fidelity, ``docs/dbn.md``).
+
         Silent frames (``speaking`` False) take the average training posture. The result is
         converted back through ``motion_norm`` (if any) and smoothed by :func:`slerp_smooth`.
 
@@ -613,6 +715,8 @@ class ConstrainedDBN:
             seed: seeds ``method="sample"`` (default: the model's ``seed``).
             speech_weight: stream weight ``w >= 0`` of the speech log-densities (default 1, the
                 model's own posterior).
+            min_duration: minimum stay in the exclusive states as a fraction ``>= 0`` of their
+                learned mean stay (default 0: the model's own geometric durations).
 
         Returns:
             ``(T, Dm)`` float32 (a list of them for a list input).
@@ -622,6 +726,8 @@ class ConstrainedDBN:
             raise ValueError(f"method must be 'viterbi', 'mmse' or 'sample', got {method!r}")
         if not (math.isfinite(speech_weight) and speech_weight >= 0):
             raise ValueError(f"speech_weight must be finite and >= 0, got {speech_weight}")
+        if not (math.isfinite(min_duration) and min_duration >= 0):
+            raise ValueError(f"min_duration must be finite and >= 0, got {min_duration}")
         single, s_list, _, c_list = self._sequences(speech, None, constraint, need_motion=False)
         if speaking is None:
             sp_list = [torch.ones(x.shape[0], dtype=torch.bool) for x in s_list]
@@ -652,18 +758,22 @@ class ConstrainedDBN:
         generator = torch.Generator().manual_seed(self.seed if seed is None else seed)
         if segs:
             params = self._device_params()
+            prior, transition, states = params["prior_"], params["transition_"], None
+            min_frames = self._min_frames(min_duration)
+            if bool((min_frames > 1).any()):
+                prior, transition, states = (x.to(self._device) for x in expand_durations(prior, transition, min_frames))
+            means = params["motion_mean_"] if states is None else params["motion_mean_"][states]
             for batch in self._batches(seg_s, None, seg_c):
                 log_b = self._emission(batch, params, with_motion=False) * speech_weight
+                if states is not None:
+                    log_b = log_b[..., states]
                 if method == "mmse":
-                    gamma = forward_backward(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"]).gamma
-                    motion = gamma @ params["motion_mean_"]
+                    gamma = forward_backward(log_b, batch.constraint, batch.lengths, prior, transition).gamma
+                    motion = gamma @ means
                 elif method == "viterbi":
-                    paths = viterbi(log_b, batch.constraint, batch.lengths, params["prior_"], params["transition_"])[0]
-                    motion = params["motion_mean_"][paths]
+                    motion = means[viterbi(log_b, batch.constraint, batch.lengths, prior, transition)[0]]
                 else:
-                    paths = sample_paths(log_b, batch.constraint, batch.lengths, params["prior_"],
-                                         params["transition_"], generator)
-                    motion = params["motion_mean_"][paths]
+                    motion = means[sample_paths(log_b, batch.constraint, batch.lengths, prior, transition, generator)]
                 motion = motion.cpu()
                 for b, j in enumerate(batch.order):
                     i, a, e = segs[j]
@@ -677,12 +787,24 @@ class ConstrainedDBN:
             result.append(out.float())
         return result[0] if single else result
 
+    def _min_frames(self, fraction: float) -> torch.Tensor:
+        """``(S,)`` minimum stay of every state for ``synthesize(min_duration=fraction)``: the
+        fraction of the learned mean stay ``1 / (1 - A[g, s, s])`` of each exclusive state under
+        its own constraint, at least 1 and at most :data:`_MAX_MIN_FRAMES`; 1 for shared states."""
+        out = torch.ones(self.n_states, dtype=torch.long)
+        if fraction > 0:
+            for g, block in enumerate(self._chains()):
+                for s in block:
+                    stay = 1.0 / max(1.0 - float(self.transition_[g, s, s]), 1e-12)
+                    out[s] = min(max(1, math.floor(fraction * stay)), _MAX_MIN_FRAMES)
+        return out
+
     # ---------------------------------------------------------------------------- persistence
     def _config(self) -> dict:
         return {"n_states": self.n_states, "n_constraints": self.n_constraints, "covariance": self.covariance,
                 "seed": self.seed, "max_iter": self.max_iter, "tol": self.tol, "reg_covar": self.reg_covar,
-                "exclusive_states": dict(self.exclusive_states), "batch_frames": self.batch_frames,
-                "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
+                "exclusive_states": dict(self.exclusive_states), "left_to_right": self.left_to_right,
+                "segmentation": self.segmentation, "batch_frames": self.batch_frames, "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
 
     def save(self, path: str | os.PathLike) -> None:
         """Write parameters and metadata to a torch file (atomically: temp file, then ``os.replace``)."""
