@@ -31,7 +31,8 @@ runs the same fidelity test on the BEAT2 speech. A *ceiling* runs the detectors 
 gestures of the training sessions back to back: the detections per minute of real gestures,
 and the ratio a generator of nothing but real gestures would reach. *Over corpus seeds*
 (``--seeds``, default 0-7): the fidelity test of the DBN variants of :data:`VARIANTS` (shared,
-exclusive states, left-to-right chains, speech weight, minimum durations) on a new corpus,
+exclusive states, left-to-right chains, speech weight, minimum durations, a prior on the
+exclusive states' motion means) on a new corpus,
 retrieval and DBN per seed, and how many of the (seed, gesture) goals each meets. Seeds are
 fixed (corpus, k-means, Lightning). Writes section ``synthesis`` of docs/results.md and two
 figures (``synthesis_fidelity.png``, ``synthesis_trajectories.png``).
@@ -91,6 +92,9 @@ VARIANTS = (
     ("chain 6 / 4 + 4 / 16 shared, time segmentation", SPLIT | {"left_to_right": True, "segmentation": "time"}, {}),
     ("chain 6 / 4 + 4 / 16 shared, speech weight 0.3", SPLIT | {"left_to_right": True}, {"speech_weight": 0.3}),
     ("chain 6 / 4 + 4 / 16 shared, min duration 0.5", SPLIT | {"left_to_right": True}, {"min_duration": 0.5}),
+    ("exclusive 4 + 8 / 4 shared, mean prior ∞", E4 | {"mean_prior": math.inf}, {}),
+    ("exclusive 6 / 4 + 4 / 16 shared, mean prior ∞", SPLIT | {"mean_prior": math.inf}, {}),
+    ("chain 6 / 4 + 4 / 16 shared, mean prior ∞", SPLIT | {"left_to_right": True, "mean_prior": math.inf}, {}),
 )
 
 
@@ -756,7 +760,9 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
                 "reserved for each head gesture and b for each hand gesture, c head and d hand states shared (one number: "
                 "both regions); *chain*: the exclusive states of each gesture a left-to-right chain (`left_to_right=True`), "
                 "initialised by equal arcs of the oscillation phase (or of time, *time segmentation*); *min duration f*: "
-                "`synthesize(min_duration=f)`; *speech weight w*: `synthesize(speech_weight=w)`.", "",
+                "`synthesize(min_duration=f)`; *speech weight w*: `synthesize(speech_weight=w)`; *mean prior ∞*: the "
+                "exclusive states' motion means held at their initial means (k-means or the chain's phases) while EM "
+                "updates the rest (`ConstrainedDBN(mean_prior=math.inf)`).", "",
                 seed_table(res["seed_rows"]), ""]
     if figs:
         out += [f"![detections per minute]({figs[0]})", "", f"![trajectories]({figs[1]})", ""]

@@ -451,6 +451,94 @@ def test_phase_segmentation_keeps_the_swing_that_time_segmentation_averages_away
         ConstrainedDBN(n_states=4, n_constraints=2, segmentation="space")
 
 
+@pytest.mark.parametrize("covariance", ["full", "diag"])
+def test_mean_prior_step_matches_hmmlearn_map_update(covariance):
+    """One EM step with ``mean_prior`` = hmmlearn's MAP step with ``means_prior`` (the prior means
+    on the motion dimensions) and ``means_weight`` (kappa there, 0 on the speech). All frames are
+    constraint 1, whose states are all exclusive; state 0 belongs to constraint 0 and is never
+    visited, so constraint 1 is a Gaussian HMM on states 1-3."""
+    hmm = pytest.importorskip("hmmlearn.hmm")
+    rng, kappa = np.random.default_rng(3), 7.0
+    model = random_model(4, 2, rng, covariance, exclusive_states={0: 1, 1: 3}, mean_prior=kappa)
+    model.prior_[1, 0] = 0
+    model.transition_[1, :, 0] = 0
+    model.prior_ /= model.prior_.sum(-1, keepdim=True)
+    model.transition_ /= model.transition_.sum(-1, keepdim=True)
+    model.motion_mean_prior_ = torch.from_numpy(rng.standard_normal((4, DM)) * 2)
+    lengths = [30, 17, 45, 1, 22]
+    speech, motion, _ = random_data(lengths, 2, rng)
+    constraint = [torch.ones(n, dtype=torch.long) for n in lengths]
+    X = np.concatenate([torch.cat([s, m], 1).numpy() for s, m in zip(speech, motion)])
+    h = hmm.GaussianHMM(3, covariance_type=covariance, init_params="", params="stmc", n_iter=1, implementation="scaling",
+                        covars_prior=0.0, covars_weight=1.0 if covariance == "diag" else 0.0, min_covar=0.0,
+                        means_prior=np.concatenate([np.zeros((3, DS)), model.motion_mean_prior_[1:].numpy()], 1),
+                        means_weight=np.r_[np.zeros(DS), np.full(DM, kappa)])
+    h.startprob_, h.transmat_ = model.prior_[1, 1:].numpy(), model.transition_[1, 1:, 1:].numpy()
+    h.means_ = np.concatenate([model.speech_mean_[1:].numpy(), model.motion_mean_[1:].numpy()], 1)
+    cov = np.zeros((3, DS + DM, DS + DM))
+    cov[:, :DS, :DS], cov[:, DS:, DS:] = model.speech_cov_[1:].numpy(), model.motion_cov_[1:].numpy()
+    h.covars_ = cov if covariance == "full" else np.diagonal(cov, axis1=1, axis2=2).copy()
+    unvisited = (model.motion_mean_[0].clone(), model.motion_cov_[0].clone())
+
+    assert math.isclose(model.summarize(speech, motion, constraint), h.score(X, lengths), rel_tol=1e-8)
+    model.from_summaries()
+    h.fit(X, lengths)
+    np.testing.assert_allclose(model.transition_[1, 1:, 1:].numpy(), h.transmat_, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(torch.cat([model.speech_mean_, model.motion_mean_], 1)[1:].numpy(), h.means_, rtol=1e-8, atol=1e-12)
+    got = model.motion_cov_[1:].numpy()
+    want = h.covars_[:, DS:, DS:] if covariance == "full" else h._covars_[:, None, DS:] * np.eye(DM)
+    np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(model.speech_cov_[1:].numpy(), h.covars_[:, :DS, :DS], rtol=1e-8, atol=1e-12)
+    assert torch.equal(model.motion_mean_[0], unvisited[0]) and torch.equal(model.motion_cov_[0], unvisited[1])
+
+
+def swings_in_noise(rng, n_runs: int = 12):
+    """Runs of a +-10 swing (1-3 cycles, either way) under constraint 1, each with 15 rest frames
+    on either side inside the run (as a retrieved span holds rest around its gesture)."""
+    speech, motion, constraint = [], [], []
+    for i in range(n_runs):
+        cycles, period, sign = 1 + i % 3, int(rng.integers(10, 16)), (-1) ** i
+        n = cycles * period
+        m = torch.from_numpy(rng.standard_normal((n + 50, DM)))
+        m[25:25 + n, 0] += 10 * sign * torch.sin(2 * math.pi * torch.arange(n, dtype=torch.float64) / period)
+        c = torch.zeros(n + 50, dtype=torch.long)
+        c[10:40 + n] = 1
+        speech.append(torch.from_numpy(rng.standard_normal((n + 50, DS))))
+        motion.append(m)
+        constraint.append(c)
+    return speech, motion, constraint
+
+
+def test_mean_prior_holds_the_chain_means_and_zero_is_plain_em():
+    s, m, c = swings_in_noise(np.random.default_rng(0), n_runs=8)
+    kw = {"n_states": 6, "n_constraints": 2, "max_iter": 8, "exclusive_states": {1: 4}, "left_to_right": True}
+    plain = ConstrainedDBN(**kw).fit(s, m, c)
+    zero = ConstrainedDBN(**kw, mean_prior=0).fit(s, m, c)
+    for name in PARAMS + ("mean_posture_",):
+        assert torch.equal(getattr(zero, name), getattr(plain, name)), name
+    assert zero.history_ == plain.history_
+    chain, m0 = [2, 3, 4, 5], plain.motion_mean_prior_
+    models = {0.0: plain} | {k: ConstrainedDBN(**kw, mean_prior=k).fit(s, m, c) for k in (30.0, 1e4, math.inf)}
+    moved = {}
+    for kappa, model in models.items():
+        assert torch.equal(model.motion_mean_prior_, m0)  # the same flat start
+        moved[kappa] = float((model.motion_mean_[chain] - m0[chain]).norm(dim=1).max())
+        h = np.array(model.history_)
+        assert (np.diff(h) >= -1e-9 * np.abs(h[1:])).all(), kappa  # the log posterior never decreases
+    # here plain EM moves the chain states (it sharpens the swing the rest frames dilute) ...
+    assert moved[0.0] > 1.0
+    assert moved[0.0] > moved[30.0] > moved[1e4] and moved[1e4] < 0.05  # ... the prior holds them
+    assert moved[math.inf] == 0.0
+    frozen = models[math.inf]
+    assert not torch.equal(frozen.motion_mean_[:2], m0[:2])  # the shared states still move
+    assert not torch.equal(frozen.motion_cov_[chain], plain.motion_cov_[chain])
+    for bad in (-1.0, math.nan):
+        with pytest.raises(ValueError, match="mean_prior"):
+            ConstrainedDBN(**kw, mean_prior=bad)
+    with pytest.raises(ValueError, match="mean_prior needs exclusive_states"):
+        ConstrainedDBN(n_states=4, n_constraints=2, mean_prior=10.0)
+
+
 def test_expand_durations_keeps_the_mean_stay():
     rng = np.random.default_rng(1)
     prior = torch.from_numpy(rng.dirichlet(np.ones(3), size=2))
@@ -628,6 +716,25 @@ def test_save_load_keeps_the_chain(tmp_path):
     back = ConstrainedDBN.load(tmp_path / "chain.pt")
     assert back.left_to_right and back.exclusive_states == {1: 2}
     assert torch.equal(back.synthesize(s[0], 1, min_duration=0.5, smoothing=0), model.synthesize(s[0], 1, min_duration=0.5, smoothing=0))
+
+
+def test_save_load_keeps_the_mean_prior(tmp_path):
+    s, m, c = swings_in_noise(np.random.default_rng(1), n_runs=4)
+    model = ConstrainedDBN(n_states=5, n_constraints=2, max_iter=3, exclusive_states={1: 3}, left_to_right=True,
+                           mean_prior=50.0).fit(s, m, c)
+    model.save(tmp_path / "map.pt")
+    back = ConstrainedDBN.load(tmp_path / "map.pt")
+    assert back.mean_prior == 50.0 and torch.equal(back.motion_mean_prior_, model.motion_mean_prior_)
+    # warm start continues towards the same prior means
+    model.fit(s, m, c, warm_start=True)
+    back.fit(s, m, c, warm_start=True)
+    assert torch.equal(back.motion_mean_, model.motion_mean_)
+    # a checkpoint written before mean_prior existed (no prior means) still loads and synthesizes
+    del model.motion_mean_prior_
+    model.mean_prior = 0.0
+    model.save(tmp_path / "old.pt")
+    old = ConstrainedDBN.load(tmp_path / "old.pt")
+    assert not hasattr(old, "motion_mean_prior_") and old.synthesize(s[0], 1, smoothing=0).shape == m[0].shape
 
 
 def test_save_load_round_trip(planted_model, tmp_path):

@@ -107,7 +107,7 @@ def test_plausibility_and_report(se, result):
 def test_seed_comparison_counts_the_goals_met(se, result):
     res, tmp = result
     cfg = dataclasses.replace(res["config"], seeds=(res["config"].seed,))
-    variants = (("3 shared", {"shared": 3}, {}), ("chain", {"exclusive": 1, "shared": 2, "left_to_right": True}, {"min_duration": 0.5}))
+    variants = (("3 shared", {"shared": 3}, {}), ("chain", {"exclusive": 1, "shared": 2, "left_to_right": True, "mean_prior": 100.0}, {"min_duration": 0.5}))
     by_seed = se.seed_comparison(res, cfg, tmp / "seeds", variants)
     rows = by_seed[cfg.seed]
     assert len(rows) == sum(len(gs) * (len(gs) + 1) for gs in se.GESTURES.values()) * len(variants)

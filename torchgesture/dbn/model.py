@@ -43,6 +43,8 @@ _EMPTY = 1.0
 #: The longest minimum stay ``synthesize(min_duration=)`` imposes (frames; bounds the expansion).
 _MAX_MIN_FRAMES = 60
 _PARAMS = ("prior_", "transition_", "speech_mean_", "speech_cov_", "motion_mean_", "motion_cov_", "mean_posture_")
+#: Saved when present (checkpoints of models fitted before ``mean_prior`` existed lack it).
+_OPTIONAL = ("motion_mean_prior_",)
 
 
 @dataclasses.dataclass
@@ -165,6 +167,18 @@ class ConstrainedDBN:
             the constraint's principal axis of motion, each standardised within the run, so
             that a chain state starts as one part of a cycle however many cycles a run holds
             and whichever way it starts; ``"time"``: equal intervals of each run's time.
+        mean_prior: ``kappa >= 0`` (``math.inf`` allowed), with exclusive states: a conjugate
+            Normal prior ``N(m0_s, motion_cov_[s] / kappa)`` on the motion mean of every exclusive
+            state ``s``, centred on its initial mean ``m0_s`` (``motion_mean_prior_``: the flat
+            start of a chain, else the k-means centre), as in MAP adaptation. The M-step becomes
+            ``mean = (kappa m0 + sum gamma x) / (kappa + sum gamma)`` and ``cov = (sum gamma
+            (x - mean)(x - mean)^T + kappa (mean - m0)(mean - m0)^T) / sum gamma`` (hmmlearn's
+            ``means_prior``/``means_weight`` update), so ``kappa`` acts as that many pseudo-frames
+            at ``m0``; ``0`` (default) is plain EM, ``inf`` freezes those means while EM updates
+            everything else. It keeps the states where they started, which EM on noisy training
+            spans may pull together; measured in ``docs/dbn.md``: over 8 corpus seeds a little
+            better for exclusive states (``inf``), worse for chains. ``history_`` then holds the
+            log-likelihood plus the log prior (up to a constant), which EM does not decrease.
         batch_frames: padded frames per forward–backward batch (memory ~ ``6 * 8 * S`` bytes each).
         device: where the EM runs (``None``: CPU); parameters are kept on the CPU in float64.
         verbose: show a tqdm progress bar.
@@ -177,7 +191,8 @@ class ConstrainedDBN:
     Learned attributes: ``prior_`` ``(G, S)``, ``transition_`` ``(G, S, S)`` (``[g, i, j]`` =
     ``P(H_t = j | H_{t-1} = i, G_t = g)``), ``speech_mean_`` ``(S, Ds)``, ``speech_cov_``
     ``(S, Ds, Ds)``, ``motion_mean_`` ``(S, Dm)``, ``motion_cov_`` ``(S, Dm, Dm)``,
-    ``mean_posture_`` ``(Dm,)`` (the training motion mean), ``history_`` (log-likelihood of every
+    ``mean_posture_`` ``(Dm,)`` (the training motion mean), ``motion_mean_prior_`` ``(S, Dm)`` (the
+    initial motion means, the centres of ``mean_prior``), ``history_`` (log-likelihood of every
     iteration, before its M-step), ``n_iter_``, ``converged_``.
 
     >>> g = torch.Generator().manual_seed(0)
@@ -192,6 +207,7 @@ class ConstrainedDBN:
     def __init__(self, n_states: int = 16, n_constraints: int = 3, covariance: str = "full", seed: int = 0, *,
                  max_iter: int = 100, tol: float = 1e-4, reg_covar: float = 1e-6,
                  exclusive_states: dict | None = None, left_to_right: bool = False, segmentation: str = "phase",
+                 mean_prior: float = 0.0,
                  batch_frames: int = 1 << 19, device=None,
                  verbose: bool = False, region: str | None = None, constraint_labels: Sequence[str] | None = None,
                  fps: float | None = None, motion_norm: ZNorm | None = None):
@@ -220,6 +236,12 @@ class ConstrainedDBN:
         self._allowed()  # validate exclusive_states now
         if self.left_to_right and not any(self._chains()):
             raise ValueError("left_to_right needs exclusive_states: it orders each constraint's exclusive block")
+        mean_prior = float(mean_prior)
+        if not mean_prior >= 0:  # also NaN
+            raise ValueError(f"mean_prior must be >= 0 (math.inf freezes the means), got {mean_prior}")
+        if mean_prior > 0 and not any(self._chains()):
+            raise ValueError("mean_prior needs exclusive_states: it holds the exclusive states' motion means")
+        self.mean_prior = mean_prior
 
     # ----------------------------------------------------------------- structure and input checks
     def _constraint_index(self, value) -> int:
@@ -433,6 +455,7 @@ class ConstrainedDBN:
         self.speech_mean_, self.motion_mean_ = means[:, :ds].contiguous(), means[:, ds:].contiguous()
         self.speech_cov_, self.motion_cov_ = covs[:, :ds, :ds].contiguous(), covs[:, ds:, ds:].contiguous()
         self.mean_posture_ = X[:, ds:].mean(0)
+        self.motion_mean_prior_ = self.motion_mean_.clone()
 
     def _flat_start(self, constraint, motion) -> torch.Tensor:
         """``(N,)`` the chain state of every frame by uniform segmentation (-1 off the chains):
@@ -568,6 +591,8 @@ class ConstrainedDBN:
         ds, cs = _cov_update(st["speech_sum"], st["speech_sq"], weight, self.reg_covar, diag)
         dm, cm = _cov_update(st["motion_sum"], st["motion_sq"], weight, self.reg_covar, diag)
         sm, mm = self.speech_mean_ + ds, self.motion_mean_ + dm
+        if self.mean_prior > 0:
+            mm, cm = self._apply_mean_prior(mm, cm, weight)
         full = weight >= _EMPTY
         if full.any():
             self.mean_posture_ = (weight[full, None] * mm[full]).sum(0) / weight[full].sum()
@@ -579,12 +604,47 @@ class ConstrainedDBN:
         self.speech_mean_, self.speech_cov_, self.motion_mean_, self.motion_cov_ = sm, cs, mm, cm
         self._n_reseeded = self._reseed(weight)
 
+    def _prior_states(self) -> torch.Tensor:
+        """``(S,)`` bool: the states whose motion mean ``mean_prior`` holds (the exclusive ones)."""
+        out = torch.zeros(self.n_states, dtype=torch.bool)
+        if self.mean_prior > 0:
+            out[[s for block in self._chains() for s in block]] = True
+        return out
+
+    def _apply_mean_prior(self, mean: torch.Tensor, cov: torch.Tensor, weight: torch.Tensor):
+        """The MAP update of the prior states from their ML mean and covariance (about that mean):
+        ``mean - f d`` and ``cov + f d d^T`` with ``d = mean - m0``, ``f = kappa / (kappa + w)``
+        (``f = 1`` for ``kappa = inf``), which is the update in the class docstring rewritten."""
+        held = self._prior_states()
+        d = mean[held] - self.motion_mean_prior_[held]
+        w = weight[held].clamp_min(1e-300)
+        f = torch.ones_like(w) if math.isinf(self.mean_prior) else self.mean_prior / (self.mean_prior + w)
+        outer = d[:, :, None] * d[:, None, :]
+        if self.covariance == "diag":
+            outer = torch.diag_embed(torch.diagonal(outer, dim1=-2, dim2=-1))
+        mean, cov = mean.clone(), cov.clone()
+        mean[held] = self.motion_mean_prior_[held] if math.isinf(self.mean_prior) else mean[held] - f[:, None] * d
+        cov[held] = cov[held] + f[:, None, None] * outer
+        return mean, cov
+
+    def _log_mean_prior(self) -> float:
+        """``-kappa/2 sum_s (mu_s - m0_s)^T cov_s^-1 (mu_s - m0_s)`` over the prior states: the log
+        prior of the current means up to a constant (0 without a prior, and for ``kappa = inf``,
+        whose means never leave ``m0``)."""
+        if not 0 < self.mean_prior < math.inf:
+            return 0.0
+        held = self._prior_states()
+        d = (self.motion_mean_[held] - self.motion_mean_prior_[held])[..., None]
+        z = torch.linalg.solve_triangular(torch.linalg.cholesky(self.motion_cov_[held]), d, upper=False)
+        return -0.5 * self.mean_prior * float((z ** 2).sum())
+
     def _reseed(self, weight: torch.Tensor) -> int:
         """Split heavy states into the empty ones; returns how many were re-seeded. Chain states
-        (``left_to_right``) have a place in their chain and are neither split nor re-seeded."""
+        (``left_to_right``) have a place in their chain, and the states under ``mean_prior`` are
+        held at theirs: they are neither split nor re-seeded."""
         allowed = self._allowed()
         weight = weight.clone()
-        fixed = torch.zeros(self.n_states, dtype=torch.bool)
+        fixed = self._prior_states()
         if self.left_to_right:
             fixed[[s for chain in self._chains() for s in chain]] = True
         count = 0
@@ -643,6 +703,7 @@ class ConstrainedDBN:
             ll = self._summarize_batches(batches)
             if reduce is not None:
                 ll = reduce(self.summaries_)
+            ll += self._log_mean_prior()  # of the parameters the E-step used, before the M-step
             self.from_summaries()
             self.history_.append(ll)
             self.n_iter_ += 1
@@ -804,7 +865,7 @@ class ConstrainedDBN:
         return {"n_states": self.n_states, "n_constraints": self.n_constraints, "covariance": self.covariance,
                 "seed": self.seed, "max_iter": self.max_iter, "tol": self.tol, "reg_covar": self.reg_covar,
                 "exclusive_states": dict(self.exclusive_states), "left_to_right": self.left_to_right,
-                "segmentation": self.segmentation, "batch_frames": self.batch_frames, "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
+                "segmentation": self.segmentation, "mean_prior": self.mean_prior, "batch_frames": self.batch_frames, "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
 
     def save(self, path: str | os.PathLike) -> None:
         """Write parameters and metadata to a torch file (atomically: temp file, then ``os.replace``)."""
@@ -812,7 +873,7 @@ class ConstrainedDBN:
         path = Path(path)
         payload = {
             "format": _FORMAT, "version": _VERSION, "config": self._config(),
-            "params": {name: getattr(self, name).clone() for name in _PARAMS},
+            "params": {name: getattr(self, name).clone() for name in _PARAMS + _OPTIONAL if hasattr(self, name)},
             "motion_norm": None if self.motion_norm is None else self.motion_norm.to_dict(),
             "fit": {"history": list(self.history_), "n_iter": getattr(self, "n_iter_", 0),
                     "converged": getattr(self, "converged_", False)},
@@ -837,8 +898,9 @@ class ConstrainedDBN:
         missing = [n for n in _PARAMS if n not in payload["params"]]
         if missing:
             raise FormatError(path, f"missing parameters: {', '.join(missing)}")
-        for name in _PARAMS:
-            setattr(model, name, payload["params"][name].double())
+        for name in _PARAMS + _OPTIONAL:
+            if name in payload["params"]:
+                setattr(model, name, payload["params"][name].double())
         fit = payload["fit"]
         model.history_, model.n_iter_, model.converged_ = list(fit["history"]), int(fit["n_iter"]), bool(fit["converged"])
         return model
