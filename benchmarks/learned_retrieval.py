@@ -36,33 +36,11 @@ sys.path.insert(0, str(ROOT))
 
 from torchgesture.evaluate import precision_recall_f
 from torchgesture.io.annotations import read_csv
-from torchgesture.models.encoder import DEFAULT_SIGMA, attach_encoder, train_encoder
-from torchgesture.reduce import reduce_span
+from torchgesture.models.encoder import DEFAULT_SIGMA, attach_encoder, negative_windows, train_encoder
 from torchgesture.retrieval import GestureRetriever
 
 BANDAI_TARGETS = ["wave_both", "wave_left", "wave_right", "bye", "byebye", "guide"]
 SYNTH_TARGETS = [("shake", "head"), ("nod", "head"), ("so_what", "hands"), ("to_fro", "hands"), ("regress", "hands")]
-
-
-def negative_windows(plain: GestureRetriever, retriever: GestureRetriever, names: list[str]):
-    """Reduced streams and their prefilter-passing candidate windows ``[start, length]``, minus
-    the windows overlapping one of the target's examples."""
-    streams, windows = [], []
-    for name in names:
-        red = retriever.reduction(name)
-        sc = plain.score_session(name)  # the plain run scores every session anyway
-        s, l = sc.passed.nonzero(as_tuple=True)
-        st, ln = sc.segmentation.starts[s], sc.segmentation.lengths[l]
-        ok = st + ln <= len(red)
-        fps = sc.fps
-        for ex in retriever.examples_:
-            if ex.session == name:
-                lo, hi = reduce_span(red, round(ex.start * fps), round(ex.end * fps))
-                ok &= (st + ln <= lo) | (st >= hi)
-        if ok.any():
-            streams.append(red.frames.float())
-            windows.append(torch.stack([st[ok], ln[ok]], 1))
-    return streams, windows
 
 
 def evaluate(r: GestureRetriever, truth_csv: Path, truth, label: str, tune: list[str], search: list[str]):
@@ -81,7 +59,7 @@ def run_target(corpus: Path, examples_csv: Path, truth_csv: Path, label: str, re
 
     t0 = time.perf_counter()
     enc_r = GestureRetriever.default(contrast=contrast).fit(corpus, examples_csv, label, region)
-    streams, windows = negative_windows(plain, enc_r, enc_r.corpus_.names)
+    streams, windows = negative_windows(enc_r)
     hard = [f[i, :n] for f, lens in enc_r.contrast_frames_.values() for i, n in enumerate(lens.tolist())]
     t1 = time.perf_counter()
     encoder, module = train_encoder(enc_r.example_frames_, enc_r.example_lengths_, streams, windows=windows,

@@ -10,6 +10,9 @@ with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`
 - ``tg``: ``GestureRetriever.default()`` (LBG-VQ reduction, multi-scale segments, one-class
   prefilter, median DTAK with warp weight 0, σ = median rule, contrast: a segment closer to another
   gesture's examples is dropped, suppression); ``tg no contrast``: the same with ``contrast=False``;
+  ``tg learned``: :func:`~torchgesture.models.encoder.learned_retriever` (``retrieve
+  --encoder-steps``: DTAK on the embeddings of a frame encoder trained at ``fit`` from the examples
+  against unlabelled windows of the streams);
 - ``MASS`` (STUMPY): on the corpus-z-normalised, unreduced stream at its own frame rate, each
   example ``(m_e, D)`` at its own length; ``stumpy.mass`` gives the z-normalised Euclidean distance
   profile of each dimension, combined as ``sqrt(mean_d d_d² / m_e)`` (the all-dimensions profile,
@@ -38,7 +41,8 @@ torchgesture's own reduced streams, multi-scale segments and prefilter survivors
     python benchmarks/retrieval_peers.py             # 6 Bandai targets + 5 synthetic gestures → docs/results-peers.md
 
 Also measured: retriever variants (:data:`TG_VARIANTS`: Zhou's step weights, wider kernels, frame velocities appended)
-and the peers at other exclusion zones (:func:`exclusion_sweep`). The full run writes
+and the peers at other exclusion zones (:func:`exclusion_sweep`); then the end-to-end methods on the
+Bandai-Namco corpora of ``--bandai-seeds`` more seeds (:func:`seed_rows`), whose mean decides the verdict. The full run writes
 ``docs/results-peers.md`` and the ``peers`` section of ``docs/results.md`` and keeps its rows in
 ``--work``; ``--from-cache`` rewrites both from them without scoring.
 """
@@ -64,6 +68,7 @@ sys.path.insert(0, str(ROOT))
 from torchgesture.evaluate import PRF, precision_recall_f
 from torchgesture.io.annotations import read_csv
 from torchgesture.io.spans import Span
+from torchgesture.models.encoder import DEFAULT_STEPS, learned_retriever
 from torchgesture.retrieval import (
     GestureRetriever,
     SessionScores,
@@ -75,8 +80,12 @@ from torchgesture.retrieval import (
 
 BANDAI_TARGETS = ["wave_both", "wave_left", "wave_right", "bye", "byebye", "guide"]
 SYNTH_TARGETS = [("nod", "head"), ("shake", "head"), ("so_what", "hands"), ("to_fro", "hands"), ("regress", "hands")]
-#: the end-to-end methods and the kernel-only ablation (``tg`` is shared)
-E2E = ("tg", "tg no contrast", "MASS", "sDTW")
+#: the end-to-end methods and the kernel-only ablation (``tg`` is shared); ``tg learned`` is
+#: ``retrieve --encoder-steps`` (a frame encoder trained from the examples, docs/learned-retrieval.md)
+E2E = ("tg", "tg no contrast", "tg learned", "MASS", "sDTW")
+#: the torchgesture configurations whose margin over the better peer the verdict reports
+TG_METHODS = ("tg", "tg learned")
+PEERS = ("MASS", "sDTW")
 ABLATION = ("tg no contrast", "MASS-seg", "DTW-seg")
 #: exclusion zone of the peers' suppression, as a fraction of the median example length
 EXCLUSION = 0.5
@@ -233,8 +242,9 @@ def protocol(cands: dict[str, list[Span]], durations: dict[str, float], truth: l
 
 
 def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
-               ablation: bool = True, tg_options: dict | None = None) -> dict:
-    """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``."""
+               ablation: bool = True, tg_options: dict | None = None, variants: bool = True) -> dict:
+    """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``
+    (``variants``: also the :data:`TG_VARIANTS`)."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
     row = {"label": label, "prf": {}, "tune": {}, "time": {}, "n_candidates": {}}
@@ -244,11 +254,10 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         row["time"][method] = seconds
         row["n_candidates"][method] = sum(len(cands[n]) for n in names)
 
-    def run_tg(method, options):
-        """Fit ``GestureRetriever.default(**tg_options, **options)``, score with its own contrast setting."""
+    def run_tg(method, options, make=GestureRetriever.default):
+        """Fit ``make(**tg_options, **options)``, score with its own contrast setting."""
         t0 = time.perf_counter()
-        r = GestureRetriever.default(**{**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label,
-                                                                              region)
+        r = make(**{**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label, region)
         scores = {n: r.score_session(n) for n in names}
         cands = {n: candidate_spans(scores[n], contrast=r.contrast) for n in names}
         record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
@@ -256,6 +265,7 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
 
     run_tg("tg", {"contrast": True})
     base, base_scores = run_tg("tg no contrast", {"contrast": False})
+    run_tg("tg learned", {}, learned_retriever)
 
     # the peers see the corpus-z-normalised angles (the retriever's ZNorm), unreduced
     streams = {n: base._region(n) for n in names}
@@ -269,7 +279,7 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         cands = {n: fn(n, label, streams[n][0].double().numpy(), streams[n][1], examples) for n in names}
         record(method, cands, durations, time.perf_counter() - t0)
 
-    for method, options in TG_VARIANTS.items():
+    for method, options in TG_VARIANTS.items() if variants else ():
         run_tg(method, options)
 
     row["peer_inputs"] = (streams, durations, examples)  # for the exclusion-zone sweep (popped by main)
@@ -357,17 +367,87 @@ def variants_table(results: dict) -> str:
     return "\n".join(out)
 
 
-def verdict(bandai: list[dict]) -> tuple[bool, str]:
-    """Whether tg beats both end-to-end peers by ≥ 0.1 mean F on the Bandai-Namco streams."""
+def _margin(rows: list[dict], method: str) -> float:
+    return _mean(rows, method) - max(_mean(rows, m) for m in PEERS)
+
+
+def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> tuple[bool, str]:
+    """Whether a torchgesture configuration beats both end-to-end peers by ≥ 0.1 mean F on the
+    Bandai-Namco streams: on the mean over the corpus seeds when there are several (the steadier
+    figure; one seed's bye/byebye/guide F rests on 4–5 clips each), else on the one corpus."""
     mean = {m: _mean(bandai, m) for m in E2E}
-    margin = mean["tg"] - max(mean["MASS"], mean["sDTW"])
-    met = margin >= 0.1
-    return met, (f"**{'Met' if met else 'Not met'}.** On the {len(bandai)} Bandai-Namco targets the mean search F is "
-                 f"{mean['tg']:.3f} for torchgesture (default: warp weight 0, contrast; {mean['tg no contrast']:.3f} "
-                 f"without contrast) "
-                 f"against {mean['MASS']:.3f} for STUMPY MASS and {mean['sDTW']:.3f} for subsequence DTW "
-                 f"(dtaidistance), end to end: a margin of {margin:+.3f} over the better peer "
-                 f"(goal: ≥ +0.1).")
+    one = (f"On the corpus of seed 0 ({len(bandai)} targets) the mean search F is {mean['tg']:.3f} for torchgesture's "
+           f"default (warp weight 0, contrast; {mean['tg no contrast']:.3f} without contrast) and {mean['tg learned']:.3f} "
+           f"with the learned frame encoder (`--encoder-steps {DEFAULT_STEPS}`), against {mean['MASS']:.3f} for STUMPY "
+           f"MASS and {mean['sDTW']:.3f} for subsequence DTW (dtaidistance), end to end: margins of "
+           f"{_margin(bandai, 'tg'):+.3f} and {_margin(bandai, 'tg learned'):+.3f} over the better peer.")
+    if not seeds or len(seeds) < 2:
+        margin = max(_margin(bandai, m) for m in TG_METHODS)
+        met = margin >= 0.1
+        return met, f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1). {one}"
+    margins = {m: np.array([_margin(rows, m) for rows in seeds.values()]) for m in TG_METHODS}
+    best = max(TG_METHODS, key=lambda m: margins[m].mean())
+    met = bool(margins[best].mean() >= 0.1)
+    n = len(seeds)
+    parts = [f"{m} {margins[m].mean():+.3f} (≥ +0.1 on {int((margins[m] >= 0.1).sum())} of {n} seeds)"
+             for m in TG_METHODS]
+    return met, (f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1 over the better peer). Over {n} Bandai-Namco "
+                 f"corpora (seeds {min(seeds)}–{max(seeds)}: other example draws and other streams from the same clips) "
+                 f"the mean margin of the mean search F over the better end-to-end peer is " + "; ".join(parts)
+                 + f" ([across corpus seeds](#across-corpus-seeds)). {one}")
+
+
+def seeds_table(seeds: dict[int, list[dict]]) -> str:
+    """Mean search F per corpus seed and method, the margins, then the mean ± sd over the seeds."""
+    methods = E2E
+    out = ["| corpus seed | " + " | ".join(f"F {m}" for m in methods) + " | "
+           + " | ".join(f"margin {m}" for m in TG_METHODS) + " |", "|---|" + "---|" * (len(methods) + len(TG_METHODS))]
+    f = {m: [] for m in methods + tuple(f"margin {t}" for t in TG_METHODS)}
+    for seed, rows in sorted(seeds.items()):
+        for m in methods:
+            f[m].append(_mean(rows, m))
+        for t in TG_METHODS:
+            f[f"margin {t}"].append(_margin(rows, t))
+        out.append(f"| {seed} | " + " | ".join(f"{f[m][-1]:.3f}" for m in methods) + " | "
+                   + " | ".join(f"{f['margin ' + t][-1]:+.3f}" for t in TG_METHODS) + " |")
+    out.append("| **mean ± sd** | " + " | ".join(f"**{np.mean(f[m]):.3f}** ± {np.std(f[m]):.3f}" for m in methods)
+               + " | " + " | ".join(f"**{np.mean(f['margin ' + t]):+.3f}** ± {np.std(f['margin ' + t]):.3f}"
+                                    for t in TG_METHODS) + " |")
+    tune = {m: np.mean([_mean_tune(rows, m) for rows in seeds.values()]) for m in methods}
+    out.append("| tune CV F, mean | " + " | ".join(f"{tune[m]:.3f}" for m in methods) + " |" + " |" * len(TG_METHODS))
+    out += ["", "| target | " + " | ".join(f"F {m}" for m in methods) + " |", "|---|" + "---|" * len(methods)]
+    labels = [r["label"] for r in next(iter(seeds.values()))]
+    for i, label in enumerate(labels):
+        out.append(f"| {label} | " + " | ".join(
+            f"{np.mean([rows[i]['prf'][m].f for rows in seeds.values()]):.2f}" for m in methods) + " |")
+    return "\n".join(out)
+
+
+def _mean_tune(rows, m):
+    return float(np.mean([r["tune"][m].f for r in rows]))
+
+
+def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
+    """The end-to-end methods on the Bandai-Namco corpus of every seed in ``seeds`` (built in
+    ``--work`` when missing; no ablation, no variants)."""
+    from torchgesture.datasets.bandai import build_bandai_corpus
+
+    out = {}
+    for seed in seeds:
+        corpus = args.work / f"bandai-seed{seed}"
+        if not (corpus / "truth.csv").exists():
+            build_bandai_corpus(corpus, args.bandai_root, seed=seed)
+        stems = sorted(q.stem for q in corpus.glob("bandai_*.npz"))
+        tune = [n for n in stems if n.startswith("bandai_tune")]
+        search = [n for n in stems if n.startswith("bandai_search")]
+        rows = []
+        for label in BANDAI_TARGETS:
+            rows.append(run_target(corpus, label, "hands", tune, search, ablation=False, variants=False))
+            rows[-1].pop("peer_inputs")
+            print(f"bandai seed {seed} {label}: " + ", ".join(f"{m} F {v.f:.2f}" for m, v in rows[-1]["prf"].items()),
+                  file=sys.stderr, flush=True)
+        out[seed] = rows
+    return out
 
 
 # ------------------------------------------------------------------ main
@@ -405,6 +485,18 @@ def _corpora(args) -> list[tuple[str, str, Path, list[str], list[str], list[tupl
     return out
 
 
+def _seed_list(text: str) -> list[int]:
+    """``"6-9"`` → [6, 7, 8, 9]; ``"1,3"`` → [1, 3]; ``""`` → []."""
+    out = []
+    try:
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            a, _, b = part.partition("-")
+            out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seeds as A-B or A,B,..., got {text!r}") from None
+    return out
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
@@ -420,6 +512,9 @@ def main(argv=None) -> None:
     p.add_argument("--no-ablation", action="store_true", help="skip the kernel-only ablation")
     p.add_argument("--tg-options", type=json.loads, default=None,
                    help='JSON options for GestureRetriever.default(), e.g. \'{"sigma_factor": 2.0}\' (writes no docs)')
+    p.add_argument("--bandai-seeds", type=_seed_list, default="6-9", metavar="A-B|A,B,...",
+                   help="also run the end-to-end methods on the Bandai-Namco corpora of these seeds ('' for none; "
+                        "default 6-9: seeds 1-5 served to choose the learned retriever's settings)")
     p.add_argument("--no-write", action="store_true", help="print the tables only")
     p.add_argument("--from-cache", action="store_true",
                    help="rewrite the docs from the rows the last full (or --quick) run saved in --work, no scoring")
@@ -428,7 +523,7 @@ def main(argv=None) -> None:
     if args.from_cache:
         with open(cache, "rb") as f:
             saved = pickle.load(f)
-        write_docs(saved["results"], saved["machine"], saved.get("sweep"))
+        write_docs(saved["results"], saved["machine"], saved.get("sweep"), saved.get("seeds"))
         return
     args.work.mkdir(parents=True, exist_ok=True)
     import stumpy
@@ -460,9 +555,15 @@ def main(argv=None) -> None:
         print(table(title, rows, E2E, ("MASS", "sDTW")) + "\n", flush=True)
         if not args.no_ablation:
             print(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) + "\n", flush=True)
+    seeds = None
+    if "bandai" in results and args.bandai_seeds and not (args.quick or args.targets or args.tg_options):
+        seeds = {0: results["bandai"][1], **seed_rows(args, [k for k in args.bandai_seeds if k != 0])}
+        with open(cache, "wb") as f:
+            pickle.dump({"results": results, "machine": machine, "sweep": sweep, "seeds": seeds}, f)
+        print(seeds_table(seeds) + "\n", flush=True)
     if args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or len(results) < 2:
         return
-    write_docs(results, machine, sweep)
+    write_docs(results, machine, sweep, seeds)
 
 
 PROTOCOL = """\
@@ -478,6 +579,12 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   prefilter, median DTAK with warp weight 0 and σ = median rule, contrast — a segment closer, by
   median DTAK, to another gesture's examples is dropped —, suppression).
   **tg no contrast**: the same with `contrast=False`.
+- **tg learned**: `torchgesture.models.encoder.learned_retriever()` (`retrieve --encoder-steps
+  60`): the same pipeline and contrast, but DTAK (σ = 0.5, warp weight 0) runs on the embeddings
+  of a small temporal convolution trained at `fit` for 60 steps (InfoNCE through soft DTAK) from
+  the target's examples against prefilter-passing windows of the unlabelled tune and search
+  streams away from the examples, with the other gestures' examples as hard negatives; no
+  annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
 - **MASS** (STUMPY `stumpy.mass`): the corpus-z-normalised, *unreduced* stream at its own frame
   rate; each example at its own length `m_e`. The per-dimension z-normalised distance profiles are
   combined as `sqrt(mean_d d_d² / m_e)` (= `sqrt(2 (1 − mean_d ρ_d))`, ρ the Pearson correlation
@@ -509,12 +616,12 @@ example spans (`examples.csv`, the target's label only; contrast also uses the o
 
 
 def _summary(results: dict) -> str:
-    out = [("| corpus | targets | F tg | F tg no contrast | F MASS | F sDTW | margin tg − best peer "
-            "| ablation: F MASS-seg / DTW-seg |"), "|---|---|---|---|---|---|---|---|"]
+    out = [("| corpus | targets | F tg | F tg no contrast | F tg learned | F MASS | F sDTW | margin tg / tg learned "
+            "− best peer | ablation: F MASS-seg / DTW-seg |"), "|---|---|---|---|---|---|---|---|---|"]
     for title, rows in results.values():
         m = {k: _mean(rows, k) for k in E2E + ABLATION}
-        out.append(f"| {title} | {len(rows)} | {m['tg']:.3f} | {m['tg no contrast']:.3f} | {m['MASS']:.3f} "
-                   f"| {m['sDTW']:.3f} | {m['tg'] - max(m['MASS'], m['sDTW']):+.3f} "
+        out.append(f"| {title} | {len(rows)} | {m['tg']:.3f} | {m['tg no contrast']:.3f} | {m['tg learned']:.3f} "
+                   f"| {m['MASS']:.3f} | {m['sDTW']:.3f} | {_margin(rows, 'tg'):+.3f} / {_margin(rows, 'tg learned'):+.3f} "
                    f"| {m['MASS-seg']:.3f} / {m['DTW-seg']:.3f} |")
     return "\n".join(out)
 
@@ -524,8 +631,8 @@ def _losses(rows: list[dict]) -> str:
     parts = []
     for r in rows:
         f = {m: r["prf"][m].f for m in E2E}
-        best = max(("MASS", "sDTW"), key=lambda m: f[m])
-        parts.append(f"{r['label']} {f['tg']:.2f} vs {best} {f[best]:.2f} ({f['tg'] - f[best]:+.2f})")
+        best = max(PEERS, key=lambda m: f[m])
+        parts.append(f"{r['label']} {f['tg']:.2f} / {f['tg learned']:.2f} vs {best} {f[best]:.2f}")
     return "; ".join(parts)
 
 
@@ -555,6 +662,12 @@ def _reading(results: dict) -> str:
   weight, so a segment can match by stretching a few well-matching frames; DTW's squared cost per
   step penalises that, and so does a warp weight below 1 (docs/dtak.md). Given torchgesture's own
   segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
+- **Learned frame spaces** (`tg learned`, `retrieve --encoder-steps 60`: the mean of DTAK on the raw
+  angles and on the embeddings of two frame encoders trained from the examples, contrast off) score
+  {mean['tg learned']:.3f} on Bandai-Namco (tune CV F {tune['tg learned']:.3f}) and {smean['tg learned']:.3f} on the synthetic corpus
+  (tune CV F {stune['tg learned']:.3f}); bye / byebye / guide {f('bye', 'tg learned')} / {f('byebye', 'tg learned')} / {f('guide', 'tg learned')}.
+  Its settings were chosen on the Bandai-Namco corpora of seeds 1–5; seed 0 and the seeds of
+  [across corpus seeds](#across-corpus-seeds) are held out from that choice.
 - **Waves** are found by tg and sDTW (wave_both {f('wave_both', 'tg')} / {f('wave_both', 'sDTW')}, wave_left
   {f('wave_left', 'tg')} / {f('wave_left', 'sDTW')}, wave_right {f('wave_right', 'tg')} / {f('wave_right', 'sDTW')}); MASS
   ({f('wave_both', 'MASS')} / {f('wave_left', 'MASS')} / {f('wave_right', 'MASS')}) z-normalises every dimension of every window, so the
@@ -602,13 +715,29 @@ def _sweep_text(results: dict, sweep: dict | None) -> str:
     return "\n".join(out)
 
 
-def write_docs(results: dict, machine: str, sweep: dict | None = None) -> None:
+def _seeds_text(seeds: dict[int, list[dict]] | None) -> str:
+    if not seeds or len(seeds) < 2:
+        return ""
+    return f"""## Across corpus seeds
+
+The same end-to-end protocol on {len(seeds)} Bandai-Namco corpora built with seeds {min(seeds)}–{max(seeds)}
+(`build_bandai_corpus(seed=...)`: another draw of the 6 example clips per target, the other clips
+shuffled over other tune and search streams; seed 0 is the corpus of the tables above). One
+corpus's bye, byebye and guide F rest on 4–5 search clips each, so a single seed moves a mean F by
+several hundredths; the mean over the seeds is what the verdict uses. Mean search F over the 6
+targets per seed; margin = F − the better of MASS and sDTW on that seed; then the per-target mean
+over the seeds.
+
+{seeds_table(seeds)}"""
+
+
+def write_docs(results: dict, machine: str, sweep: dict | None = None, seeds: dict | None = None) -> None:
     """``docs/results-peers.md`` (everything) and the ``peers`` section of ``docs/results.md``."""
     from benchmarks._results import write_section
     from torchgesture.io._atomic import atomic_path
 
     bandai = results.get("bandai", ("", []))[1]
-    met, words = verdict(bandai)
+    met, words = verdict(bandai, seeds)
     today = datetime.date.today().isoformat()
     e2e = "\n\n".join(table(title, rows, E2E, ("MASS", "sDTW")) for title, rows in results.values())
     abl = "\n\n".join(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) for title, rows in results.values())
@@ -625,7 +754,7 @@ by hand: rerun the script (`--quick` for one target per corpus, no files written
 
 {words}
 
-Per Bandai-Namco target (tg vs the better end-to-end peer): {_losses(bandai)}.
+Per Bandai-Namco target of seed 0 (tg / tg learned vs the better end-to-end peer): {_losses(bandai)}.
 
 {_summary(results)}
 
@@ -663,6 +792,8 @@ appended to the angles as features, z-normalised with them (`velocity=True`). Ev
 {variants_table(results)}
 
 {_sweep_text(results, sweep)}
+
+{_seeds_text(seeds)}
 
 ## Timings (wall seconds, summed over the targets)
 

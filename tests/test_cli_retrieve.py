@@ -71,6 +71,23 @@ def test_threshold_sessions_and_sigma(corpus, tmp_path, capsys):
     assert record["velocity"] is True and record["warp_weight"] == 1.0 and "warp weight 1;" in capsys.readouterr().out
 
 
+def test_learned_encoder(corpus, tmp_path, capsys):
+    assert retrieve(corpus, tmp_path / "enc.csv", "--encoder-steps", "3", "--threshold", "0.5", "--sessions",
+                    "synth_002", "--summary", str(tmp_path / "enc.json")) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "learned encoder (3 steps)" in line and "contrast off" in line
+    record = json.loads((tmp_path / "enc.json").read_text())
+    assert record["encoder_steps"] == 3 and record["contrast"] is False
+    assert retrieve(corpus, tmp_path / "enc2.csv", "--encoder-steps", "2", "--sigma", "0.3", "--contrast",
+                    "--threshold", "0.5", "--sessions", "synth_002") == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "sigma 0.3;" in line and "contrast on" in line  # the raw-angle part's width
+    assert all(d.score >= 0.5 for d in read_csv(tmp_path / "enc.csv"))
+    with pytest.raises(SystemExit):  # argparse refuses it before anything runs
+        retrieve(corpus, tmp_path / "none.csv", "--encoder-steps", "0")
+    assert "expected a positive integer" in capsys.readouterr().err and not (tmp_path / "none.csv").exists()
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--gesture", "wave"], "no examples labelled 'wave' (labels present: nod, regress, shake, so_what, to_fro)"),
     (["--sessions", "synth_009"], "--sessions names unknown session(s) synth_009"),

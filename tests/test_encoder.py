@@ -14,9 +14,13 @@ from torchgesture.models.encoder import (
     ContrastiveBatches,
     EncodedAligner,
     EncoderTraining,
+    AlignerEnsemble,
     FrameEncoder,
+    LearnedAligner,
     _loo_mean,
     attach_encoder,
+    learned_retriever,
+    negative_windows,
     train_encoder,
 )
 
@@ -262,3 +266,102 @@ def test_attach_encoder_to_retriever(tmp_path: Path):
     with torch.no_grad():
         z = encoder(r2.example_frames_, r2.example_lengths_).double()
     assert r2.sigma_ == pytest.approx(adaptive_sigma(z, r2.example_lengths_, rule="median"))
+
+
+@pytest.fixture(scope="module")
+def nod_corpus(tmp_path_factory):
+    """One session with a nod every 10 s (30 fps) and two example spans of it."""
+    from torchgesture.io.bvh import write_bvh
+
+    out = tmp_path_factory.mktemp("learned")
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(900) / 30.0
+    nod = ((t % 10 > 2) & (t % 10 < 3)).float() * (2 * math.pi * (t % 10 - 2)).sin().abs() * 15
+    head = torch.stack([torch.zeros(900), nod + 0.2 * torch.randn(900, generator=g), torch.zeros(900)], 1)
+    write_bvh(out / "s1.bvh", {"head": head}, 30.0)
+    return out, [Span(2, 3, "nod", "s1"), Span(12, 13, "nod", "s1")]
+
+
+def test_negative_windows_avoid_the_examples(nod_corpus):
+    from torchgesture.reduce import reduce_span
+    from torchgesture.retrieval import GestureRetriever
+
+    corpus, examples = nod_corpus
+    r = GestureRetriever.default().fit(corpus, examples, "nod", "head")
+    streams, windows = negative_windows(r)
+    red, seg, passed = r.prefiltered("s1")
+    assert len(streams) == 1 and torch.equal(streams[0], red.frames.float())
+    w = windows[0]
+    assert 0 < len(w) < int(passed.sum())  # the windows on the examples are gone, the rest are candidates
+    assert torch.all(w[:, 0] + w[:, 1] <= len(red))
+    for ex in examples:
+        lo, hi = reduce_span(red, round(ex.start * 30), round(ex.end * 30))
+        assert torch.all((w[:, 0] + w[:, 1] <= lo) | (w[:, 0] >= hi))
+
+
+def test_learned_aligner_trains_at_fit(nod_corpus):
+    from torchgesture.dtak import MultiScaleDTAK
+    from torchgesture.retrieval import GestureRetriever
+
+    corpus, examples = nod_corpus
+    r = learned_retriever(steps=4)
+    assert isinstance(r.aligner, LearnedAligner) and r.contrast is False and r.sigma_rule == "median"
+    assert r.aligner.warp_weight == GestureRetriever.default().aligner.warp_weight
+    with pytest.raises(RuntimeError, match="replaces it"):
+        r.aligner(torch.zeros(5, 3), torch.arange(2), torch.tensor([2]), torch.zeros(1, 2, 3))
+    r.fit(corpus, examples, "nod", "head")
+    plain = GestureRetriever.default().fit(corpus, examples, "nod", "head")
+    a = r.aligner_
+    assert isinstance(a, AlignerEnsemble) and a.weights == [0.5, 0.25, 0.25]
+    raw, e0, e1 = a.parts
+    assert isinstance(raw, MultiScaleDTAK) and raw.sigma == plain.sigma_ == r.sigma_  # the raw width by the rule
+    # each encoder is train_encoder's on the same parts, seeds 0 and 1
+    streams, windows = negative_windows(r)
+    for part, seed in ((e0, 0), (e1, 1)):
+        assert isinstance(part, EncodedAligner) and part.sigma == 0.5
+        ref = train_encoder(r.example_frames_, r.example_lengths_, streams, windows=windows, steps=4, seed=seed,
+                            progress=False)
+        assert all(torch.equal(x, y) for x, y in zip(part.encoder.state_dict().values(), ref.state_dict().values()))
+    # scores: the weighted mean of the parts' DTAK; leave-one-out scores likewise (pairwise)
+    sc = r.score_session("s1")
+    s, l = sc.passed.nonzero(as_tuple=True)
+    red = r.reduction("s1")
+    stream = torch.cat([red.frames.double(), red.frames[-1:].double().expand(int(sc.segmentation.lengths[-1]), -1)])
+    parts = [p(stream, sc.segmentation.starts[s[:3]], sc.segmentation.lengths, r.example_frames_, r.example_lengths_)
+             for p in a.parts]
+    ref = (0.5 * parts[0] + 0.25 * parts[1] + 0.25 * parts[2]).double().mean(-1)  # the median of 2 examples
+    assert torch.allclose(sc.score[s[:3], l[:3]], ref[torch.arange(3), l[:3]], atol=1e-9)
+    pair = a.pairwise(r.example_frames_, r.example_frames_, r.example_lengths_, r.example_lengths_)
+    assert torch.allclose(r.loo_scores_, torch.stack([pair[0, 1], pair[1, 0]]).double(), atol=1e-9)
+    assert r.retrieve(threshold=-1.0)
+
+
+def test_learned_aligner_one_encoder_alone(nod_corpus):
+    corpus, examples = nod_corpus
+    r = learned_retriever(steps=3, n_encoders=1, raw_weight=0.0).fit(corpus, examples, "nod", "head")
+    assert isinstance(r.aligner_, EncodedAligner) and r.sigma_ == 0.5
+    enc = r.aligner_.encode(r.example_frames_, r.example_lengths_)
+    sim = cdist_dtak(enc, enc, 0.5, r.example_lengths_, r.example_lengths_, warp_weight=r.aligner_.warp_weight)
+    assert torch.allclose(r.loo_scores_, torch.stack([sim[0, 1], sim[1, 0]]).double(), atol=1e-6)
+
+
+def test_aligner_ensemble_checks():
+    from torchgesture.dtak import MultiScaleDTAK
+
+    with pytest.raises(ValueError, match="at least one"):
+        AlignerEnsemble([])
+    with pytest.raises(ValueError, match="non-negative"):
+        AlignerEnsemble([MultiScaleDTAK(1.0)], [-1.0])
+    with pytest.raises(ValueError, match="share one warp weight"):
+        AlignerEnsemble([MultiScaleDTAK(1.0, warp_weight=0.0), MultiScaleDTAK(1.0, warp_weight=1.0)])
+
+
+@pytest.mark.parametrize("kwargs, match", [({"steps": 0}, "steps must be a positive integer"),
+                                           ({"steps": 2.5}, "steps must be a positive integer"),
+                                           ({"n_encoders": 0}, "n_encoders must be a positive integer"),
+                                           ({"raw_weight": 1.0}, r"raw_weight must be in \[0, 1\)"),
+                                           ({"encoder_sigma": -1.0}, "encoder_sigma must be a positive number"),
+                                           ({"warp_weight": 2.0}, "warp_weight")])
+def test_learned_aligner_bad_config(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        LearnedAligner(**kwargs)

@@ -204,9 +204,11 @@ def _check_learned_retrieval(exp: Path, gestures: list[str], region: str) -> Non
         plain = result["plain"]
         assert (plain["n_detections"], plain["n_truth"]) == (int(row.group(1)), int(row.group(2))), (plain, row)
         assert result["encoded"]["n_truth"] == plain["n_truth"]
-        assert math.isfinite(result["loss_first"]) and math.isfinite(result["loss_last"])
-        encoder = FrameEncoder.load(exp / "learned_retrieval" / f"{g}_encoder.pt")
-        assert encoder.in_dim == (3 if region == "head" else 12) and encoder.dim == 4  # tiny: encoder_dim 4
+        assert result["encoders"] == 2 and len(result["loss_last"]) == 2
+        assert all(math.isfinite(x) for x in result["loss_first"] + result["loss_last"])
+        for k in range(2):
+            encoder = FrameEncoder.load(exp / "learned_retrieval" / f"{g}_encoder_{k}.pt")
+            assert encoder.in_dim == (3 if region == "head" else 12) and encoder.dim == 4  # tiny: encoder_dim 4
 
 
 def _check_generator(exp: Path, gesture: str, region: str) -> None:

@@ -73,3 +73,28 @@ def test_sdtw_finds_the_planted_pattern_with_its_span(rp, data):
         assert s.start * 10 == pytest.approx(a, abs=4)
         assert s.end * 10 == pytest.approx(a + LENGTH, abs=4)
     assert top[-1].score > max(s.score for s in spans if s not in top)
+
+
+def _rows(f: dict[str, float], labels=("a", "b")):
+    from torchgesture.evaluate import PRF
+
+    def prf(x):
+        return PRF(x, x, x, 1, 1, 1, 1)
+    return [{"label": lab, "prf": {m: prf(v) for m, v in f.items()}, "tune": {m: prf(v) for m, v in f.items()}}
+            for lab in labels]
+
+
+def test_verdict_over_seeds_uses_the_mean_margin(rp):
+    base = {"tg": 0.6, "tg no contrast": 0.6, "MASS": 0.5, "sDTW": 0.55}
+    seeds = {0: _rows({**base, "tg learned": 0.70}), 1: _rows({**base, "tg learned": 0.64}),
+             2: _rows({**base, "tg learned": 0.60})}
+    met, words = rp.verdict(seeds[0], seeds)
+    # tg learned: margins +0.15, +0.09, +0.05 → mean +0.097 < 0.1; tg +0.05 each
+    assert not met and "Not met" in words and "tg learned +0.097 (≥ +0.1 on 1 of 3 seeds)" in words
+    seeds[2] = _rows({**base, "tg learned": 0.72})
+    met, words = rp.verdict(seeds[0], seeds)
+    assert met and "tg learned +0.137 (≥ +0.1 on 2 of 3 seeds)" in words and "tg +0.050 (≥ +0.1 on 0 of 3" in words
+    # a single corpus decides on its own margins
+    assert rp.verdict(seeds[1])[0] is False and rp.verdict(seeds[0])[0] is True
+    table = rp.seeds_table(seeds)
+    assert "| **mean ± sd** |" in table and "| a |" in table and "| 2 | 0.600 |" in table

@@ -367,9 +367,12 @@ def loo_scores(examples: torch.Tensor, example_lengths: torch.Tensor, aligner: n
         raise ValueError("leave-one-out scores need at least two examples")
     from .dtak import cdist_dtak
 
-    sim = cdist_dtak(examples, examples, aligner.sigma, example_lengths, example_lengths,
-                     backend=getattr(aligner, "backend", "auto"),
-                     warp_weight=getattr(aligner, "warp_weight", 1.0)).double()
+    if hasattr(aligner, "pairwise"):  # its own frame space (models.encoder.EncodedAligner, AlignerEnsemble)
+        sim = aligner.pairwise(examples, examples, example_lengths, example_lengths).double()
+    else:
+        sim = cdist_dtak(examples, examples, aligner.sigma, example_lengths, example_lengths,
+                         backend=getattr(aligner, "backend", "auto"),
+                         warp_weight=getattr(aligner, "warp_weight", 1.0)).double()
     off = sim[~torch.eye(E, dtype=torch.bool)].reshape(E, E - 1)
     return _median(off, -1)
 
@@ -608,7 +611,9 @@ class GestureRetriever(nn.Module):
     def fit(self, corpus: Corpus | str | os.PathLike, examples: Sequence[Span] | str | os.PathLike, label: str,
             region: str, progress: bool = False) -> "GestureRetriever":
         """Prepare the search for ``label``: normaliser, reductions of the example sessions,
-        example sequences, prefilter, contrast sets and the examples-only threshold.
+        example sequences, prefilter, contrast sets and the examples-only threshold. An aligner
+        that learns (one with ``fit_retriever``, e.g. :class:`~torchgesture.models.encoder.LearnedAligner`)
+        is trained last, on the parts fitted so far, and replaced by what it returns.
 
         Args:
             corpus: the corpus (or its directory).
@@ -705,6 +710,9 @@ class GestureRetriever(nn.Module):
                                                      factor=self.sigma_factor)
             except ValueError as err:
                 raise FormatError(where, f"cannot derive sigma from the {label!r} examples ({region}): {err}") from None
+        learn = getattr(self.aligner_, "fit_retriever", None)
+        if learn is not None:  # a learned aligner (models.encoder.LearnedAligner) trains on the parts fitted so far
+            self.aligner_ = learn(self, progress=progress)
         self.sigma_ = float(self.aligner_.sigma)
         if len(ex) > 1:
             self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
@@ -741,6 +749,15 @@ class GestureRetriever(nn.Module):
         with torch_threads(1):
             return _median(tau.double(), -1)
 
+    def prefiltered(self, name: str) -> tuple[Reduction, Segmentation, torch.Tensor]:
+        """The session's reduction, its candidate segments and the ``(S, L)`` bool mask of those the
+        prefilter passes: the first steps of :meth:`score_session`, without DTAK."""
+        self._check_fitted()
+        red = self.reduction(name)
+        with torch_threads(1):
+            seg = self.segmenter(len(red), self.example_lengths_)
+        return red, seg, self._passed(red.frames.double(), seg)
+
     def score_session(self, name: str, contrast: bool | None = None) -> SessionScores:
         """Reduce, segment, prefilter and score one session (cached per session).
 
@@ -753,10 +770,7 @@ class GestureRetriever(nn.Module):
         contrast = self.contrast if contrast is None else contrast
         result = self._scores.get(name)
         if result is None:
-            red = self.reduction(name)
-            with torch_threads(1):
-                seg = self.segmenter(len(red), self.example_lengths_)
-            passed = self._passed(red.frames.double(), seg)
+            red, seg, passed = self.prefiltered(name)
             score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
             result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score)
             self._scores[name] = result

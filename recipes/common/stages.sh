@@ -382,13 +382,18 @@ stage_10() {  # train_generator: the Lightning GRU on stage 6's detections and t
   wrote "$out/compare.json"
 }
 
-stage_11() {  # learned_retrieval: a frame encoder trained from the examples, plain vs encoded retrieval
+stage_11() {  # learned_retrieval: plain vs learned retrieval (frame encoders trained from the examples)
   rm -rf "$exp/learned_retrieval"
   steps learned-retrieval "$corpus" "${retrieval_opts[@]}" --gesture "${gestures[@]}" --truth "$corpus/truth.csv" \
     --folds "$threshold_folds" --steps "$encoder_steps" --dim "$encoder_dim" --encoder-sigma "$encoder_sigma" \
     --gamma "$encoder_gamma" --temperature "$encoder_temperature" --seed "$encoder_seed" \
+    --encoders "$encoder_count" --raw-weight "$encoder_raw_weight" --encoder-contrast "$encoder_contrast" \
     --out "$exp/learned_retrieval/{gesture}"
-  for g in "${gestures[@]}"; do wrote "$exp/learned_retrieval/$g.json" "$exp/learned_retrieval/${g}_encoder.pt"; done
+  local g e  # not k: wrote() reads the stage number from k
+  for g in "${gestures[@]}"; do
+    wrote "$exp/learned_retrieval/$g.json"
+    for ((e = 0; e < encoder_count; e++)); do wrote "$exp/learned_retrieval/${g}_encoder_$e.pt"; done
+  done
 }
 
 # ---------------------------------------------------------------------------- driver

@@ -14,9 +14,9 @@ Steps (each writes its output atomically and prints one line saying what it wrot
 ``clips``        stage 8: cut the best detections (motion, speech, labels) into short clips.
 ``compare-synth`` stage 10: detections per minute of the gestures in synthesized (and recorded)
                  motion, by the retriever fitted on the corpus → compare.json.
-``learned-retrieval`` stage 11: train a frame encoder from the examples, and search with the plain
-                 and the encoded retriever (CV threshold on the tune sessions, P/R/F on the
-                 search sessions) → GESTURE.json, GESTURE_encoder.pt.
+``learned-retrieval`` stage 11: search with the plain and the learned retriever (frame encoders
+                 trained from the examples at fit; CV threshold on the tune sessions, P/R/F on
+                 the search sessions) → GESTURE.json, GESTURE_encoder_K.pt.
 ``corpus-id``    a fingerprint of a corpus (its CSVs and motion files), to tell whether another
                  recipe's detections were made on the same corpus.
 ``results``      RESULTS.md of a finished exp dir: what every stage reported, and its time.
@@ -110,15 +110,19 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detrend", type=_detrend, default=None, help="seconds of moving average removed first")
 
 
+def retriever_options(args) -> dict:
+    """The ``GestureRetriever.default`` options of the retrieval arguments."""
+    return {"sigma": args.sigma, "n_codes": args.codes, "max_gap": args.max_gap, "start_step": args.start_step,
+            "n_scales": args.scales, "nu": args.nu, "target_accuracy": args.target_accuracy,
+            "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend}
+
+
 def retriever(args):
     """The :class:`~torchgesture.retrieval.GestureRetriever` ``torchgesture retrieve`` builds from
     the same settings."""
     from torchgesture.retrieval import GestureRetriever
 
-    return GestureRetriever.default(sigma=args.sigma, n_codes=args.codes, max_gap=args.max_gap,
-                                    start_step=args.start_step, n_scales=args.scales, nu=args.nu,
-                                    target_accuracy=args.target_accuracy, contrast=args.contrast == "true",
-                                    warp_weight=args.warp_weight, detrend_s=args.detrend)
+    return GestureRetriever.default(**retriever_options(args))
 
 
 def fitted(args, gesture: str):
@@ -349,31 +353,6 @@ def step_compare_synth(args) -> None:
               f" ({next(iter(rows.values()))['seconds']:.0f} s clips)")
 
 
-def _negative_windows(plain, retriever) -> tuple[list, list]:
-    """The reduced streams and their prefilter-passing candidate windows ``[start, length]``
-    (as ``benchmarks/learned_retrieval.py``), minus those overlapping one of the target's examples:
-    the encoder's negatives, no label but the examples' used."""
-    import torch
-
-    from torchgesture.reduce import reduce_span
-
-    streams, windows = [], []
-    for name in retriever.corpus_.names:
-        red = retriever.reduction(name)
-        sc = plain.score_session(name)
-        s, l = sc.passed.nonzero(as_tuple=True)
-        st, ln = sc.segmentation.starts[s], sc.segmentation.lengths[l]
-        ok = st + ln <= len(red)
-        for ex in retriever.examples_:
-            if ex.session == name:
-                lo, hi = reduce_span(red, round(ex.start * sc.fps), round(ex.end * sc.fps))
-                ok &= (st + ln <= lo) | (st >= hi)
-        if ok.any():
-            streams.append(red.frames.float())
-            windows.append(torch.stack([st[ok], ln[ok]], 1))
-    return streams, windows
-
-
 def step_learned_retrieval(args) -> None:
     for gesture in args.gesture:
         learned_one(args, gesture, out_path(args, gesture))
@@ -384,7 +363,7 @@ def learned_one(args, gesture: str, stem: Path) -> None:
 
     from torchgesture.evaluate import precision_recall_f
     from torchgesture.io.annotations import read_csv
-    from torchgesture.models.encoder import attach_encoder, train_encoder
+    from torchgesture.models.encoder import learned_retriever
 
     tune, search = sessions_in(args.corpus, "tune"), sessions_in(args.corpus, "search")
     if not tune or not search:
@@ -400,31 +379,33 @@ def learned_one(args, gesture: str, stem: Path) -> None:
     plain = fitted(args, gesture)
     result_plain = evaluate(plain)
     t1 = time.perf_counter()
-    enc = fitted(args, gesture)
-    streams, windows = _negative_windows(plain, enc)
-    # the other gestures' examples (the contrast set) are the hard negatives
-    hard = [f[i, :n] for f, lens in enc.contrast_frames_.values() for i, n in enumerate(lens.tolist())]
+    # the same settings, with a LearnedAligner: it trains the encoders at fit (the other gestures'
+    # examples as hard negatives) and scores by raw + encoded DTAK
+    options = retriever_options(args)
+    options.pop("contrast")
+    learned = learned_retriever(args.steps, seed=args.seed, n_encoders=args.encoders, raw_weight=args.raw_weight,
+                                contrast=args.encoder_contrast == "true",
+                                encoder_options={"encoder_sigma": args.encoder_sigma, "dim": args.dim,
+                                                 "gamma": args.gamma, "temperature": args.temperature}, **options)
+    learned.fit(args.corpus, args.examples, gesture, args.region)
     t2 = time.perf_counter()
-    encoder, module = train_encoder(enc.example_frames_, enc.example_lengths_, streams, windows=windows,
-                                    hard_negatives=hard, steps=args.steps, dim=args.dim, sigma=args.encoder_sigma,
-                                    gamma=args.gamma, temperature=args.temperature, seed=args.seed, progress=False,
-                                    return_module=True)
+    result_enc = evaluate(learned)
     t3 = time.perf_counter()
-    attach_encoder(enc, encoder, sigma=args.encoder_sigma)
-    result_enc = evaluate(enc)
-    t4 = time.perf_counter()
+    encoded = [a for a in getattr(learned.aligner_, "parts", [learned.aligner_]) if hasattr(a, "encoder")]
     stem.parent.mkdir(parents=True, exist_ok=True)
-    checkpoint = encoder.save(stem.with_name(f"{stem.name}_encoder.pt"))
-    result = {"gesture": gesture, "region": args.region, "n_examples": len(enc.examples_), "tune_sessions": tune,
-              "search_sessions": search, "steps": args.steps, "dim": args.dim, "seed": args.seed,
-              "loss_first": module.history[0][0], "loss_last": module.history[-1][0],
-              "plain": result_plain, "encoded": result_enc, "encoder": str(checkpoint),
-              "seconds": {"plain": t1 - t0, "train": t3 - t2, "encoded": t4 - t1}}
+    checkpoints = [str(a.encoder.save(stem.with_name(f"{stem.name}_encoder_{k}.pt"))) for k, a in enumerate(encoded)]
+    losses = [a.history[-1][0] for a in encoded]
+    result = {"gesture": gesture, "region": args.region, "n_examples": len(learned.examples_), "tune_sessions": tune,
+              "search_sessions": search, "steps": args.steps, "encoders": len(encoded), "raw_weight": args.raw_weight,
+              "dim": args.dim, "seed": args.seed, "loss_first": [a.history[0][0] for a in encoded],
+              "loss_last": losses, "plain": result_plain, "encoded": result_enc, "encoder_files": checkpoints,
+              "seconds": {"plain": t1 - t0, "fit_and_train": t2 - t1, "encoded": t3 - t1}}
     path = write_json(stem.with_name(f"{stem.name}.json"), result)
     p, e = result_plain, result_enc
     print(f"{path}: {gesture} search P/R/F plain {p['precision']:.2f}/{p['recall']:.2f}/{p['f']:.2f}, "
-          f"encoded {e['precision']:.2f}/{e['recall']:.2f}/{e['f']:.2f} (F {e['f'] - p['f']:+.2f}); "
-          f"encoder {args.steps} steps in {t3 - t2:.0f} s, loss {result['loss_first']:.3f} -> {result['loss_last']:.3f}")
+          f"learned {e['precision']:.2f}/{e['recall']:.2f}/{e['f']:.2f} (F {e['f'] - p['f']:+.2f}); "
+          f"{len(encoded)} encoder(s) x {args.steps} steps, fit in {t2 - t1:.0f} s, last loss "
+          + ", ".join(f"{x:.3f}" for x in losses))
 
 
 # --------------------------------------------------------------------------------------------
@@ -586,17 +567,18 @@ def step_results(args) -> None:
     learned = [exp / "learned_retrieval" / f"{g}.json" for g in gestures]
     if all(p.is_file() for p in learned):
         out += ["## Learned retrieval (stage 11)", "",
-                "A frame encoder trained from the examples (docs/learned-retrieval.md), attached to the same "
-                "retriever; both thresholds by CV on the tune sessions, P/R/F on the search sessions.", "",
-                "| gesture | plain P / R / F | encoded P / R / F | ΔF | tune CV F plain → encoded | steps | loss first "
-                "→ last | train s |", "|---|---|---|---|---|---|---|---|"]
+                "The learned retriever (`learned_retriever`, docs/learned-retrieval.md): frame encoders trained "
+                "from the examples at fit, the score the mean of raw and encoded DTAK; both thresholds by CV on the "
+                "tune sessions, P/R/F on the search sessions.", "",
+                "| gesture | plain P / R / F | learned P / R / F | ΔF | tune CV F plain → learned | encoders × steps "
+                "| last loss | fit s |", "|---|---|---|---|---|---|---|---|"]
         for path in learned:
             r = json.loads(path.read_text())
             p, e = r["plain"], r["encoded"]
             out.append(f"| {r['gesture']} | {p['precision']:.2f} / {p['recall']:.2f} / {p['f']:.2f} "
                        f"| {e['precision']:.2f} / {e['recall']:.2f} / {e['f']:.2f} | {e['f'] - p['f']:+.2f} "
-                       f"| {p['tune_f']:.2f} → {e['tune_f']:.2f} | {r['steps']} "
-                       f"| {r['loss_first']:.3f} → {r['loss_last']:.3f} | {r['seconds']['train']:.0f} |")
+                       f"| {p['tune_f']:.2f} → {e['tune_f']:.2f} | {r['encoders']} × {r['steps']} "
+                       f"| {' / '.join(f'{x:.3f}' for x in r['loss_last'])} | {r['seconds']['fit_and_train']:.0f} |")
         out.append("")
     times = []
     for k in range(12):
@@ -654,9 +636,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--encoder-sigma", type=float, default=0.5, help="kernel width on the embeddings")
     p.add_argument("--gamma", type=float, default=0.05, help="soft-DTAK smoothing")
     p.add_argument("--temperature", type=float, default=0.05, help="InfoNCE temperature")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the first encoder's training seed (then +1, ...)")
+    p.add_argument("--encoders", type=int, default=2, help="encoders trained and averaged")
+    p.add_argument("--raw-weight", type=float, default=0.5, help="the raw-angle DTAK's share of the score")
+    p.add_argument("--encoder-contrast", choices=("true", "false"), default="false",
+                   help="contrast in the learned retriever's decision")
     p.add_argument("--out", type=Path, required=True,
-                   help="output stem ({gesture} is replaced): STEM.json and STEM_encoder.pt")
+                   help="output stem ({gesture} is replaced): STEM.json and STEM_encoder_K.pt")
     p.set_defaults(run=step_learned_retrieval)
 
     p = sub.add_parser("clips")

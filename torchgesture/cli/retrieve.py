@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._args import unit
+from ._args import positive_int, unit
 
 NAME = "retrieve"
 #: --strategy values (torchgesture.distributed_retrieval.STRATEGIES, without importing Lightning here)
@@ -47,6 +47,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
                         help="DTAK weight of the warping steps in [0, 1]: 1 = Zhou's DTAK (warping is free), "
                              "default 0 (only matched frame pairs count; measured best, docs/dtak.md)")
+    parser.add_argument("--encoder-steps", type=positive_int, default=None, metavar="N",
+                        help="learn frame spaces first: train two frame encoders for N steps each from the "
+                             "examples against unlabelled windows of the corpus, and score by the mean of DTAK on "
+                             "the raw angles and on their embeddings (e.g. 60; contrast then defaults to off; "
+                             "docs/learned-retrieval.md)")
     parser.add_argument("--velocity", action="store_true",
                         help="append the angles' velocities to them as features (finds velocity bursts on a "
                              "drifting posture; off by default, see docs/retrieval.md)")
@@ -125,7 +130,12 @@ def run(args) -> int:
         options["contrast"] = args.contrast
     if args.detrend is not None and not args.detrend > 0:
         raise FormatError("--detrend", f"expected a positive number of seconds, got {args.detrend}")
-    retriever = GestureRetriever.default(sigma=_sigma(args.sigma), **options)
+    if args.encoder_steps is None:
+        retriever = GestureRetriever.default(sigma=_sigma(args.sigma), **options)
+    else:
+        from ..models.encoder import learned_retriever
+
+        retriever = learned_retriever(args.encoder_steps, sigma=_sigma(args.sigma), **options)
     retriever.fit(corpus, args.examples, args.gesture, args.region, progress=not args.quiet)
     tune = None
     if args.tune and args.threshold is None:
@@ -171,7 +181,7 @@ def run(args) -> int:
     if args.summary:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
-                   "warp_weight": warp,
+                   "warp_weight": warp, "encoder_steps": args.encoder_steps,
                    "velocity": retriever.velocity, "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
@@ -179,5 +189,6 @@ def run(args) -> int:
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
           f"warp weight {warp:g}; contrast {'on' if contrast else 'off'}; "
+          f"{f'learned encoder ({args.encoder_steps} steps); ' if args.encoder_steps else ''}"
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0

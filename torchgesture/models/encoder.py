@@ -38,22 +38,30 @@ from torch.nn import functional as F
 from ..dtak import _check_warp, adaptive_sigma, cdist_dtak, multiscale_dtak
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
-from ..retrieval import loo_scores
+from ..retrieval import examples_threshold, loo_scores
 from ..soft_dtak import soft_cdist_dtak
 from .._runtime import torch_threads
 
 __all__ = [
+    "AlignerEnsemble",
     "DEFAULT_SIGMA",
     "ContrastiveBatches",
     "EncodedAligner",
+    "DEFAULT_STEPS",
     "EncoderTraining",
     "FrameEncoder",
+    "LearnedAligner",
     "attach_encoder",
+    "learned_retriever",
+    "negative_windows",
     "train_encoder",
 ]
 
 #: Default kernel width on the unit-sphere embeddings (distances lie in [0, 2]).
 DEFAULT_SIGMA = 0.5
+#: Default training steps of :class:`LearnedAligner`: the encoder memorises the few examples
+#: within tens of steps (``docs/learned-retrieval.md``).
+DEFAULT_STEPS = 60
 
 
 def _lengths_or_full(lengths, n: int, t: int, device) -> torch.Tensor:
@@ -468,6 +476,8 @@ class EncodedAligner(nn.Module):
             raise ValueError(f"sigma must be a positive number, got {sigma!r}")
         self.encoder, self.sigma, self.backend = encoder.eval(), float(sigma), backend
         self.warp_weight = _check_warp(warp_weight)
+        #: the training history (:attr:`EncoderTraining.history`) when :class:`LearnedAligner` trained it
+        self.history: list | None = None
 
     @torch.no_grad()
     def encode(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
@@ -510,14 +520,192 @@ def attach_encoder(retriever, encoder: FrameEncoder, sigma: float | str = DEFAUL
     if not hasattr(retriever, "example_frames_"):
         raise RuntimeError("attach_encoder needs a fitted GestureRetriever; call fit(...) first")
     warp = getattr(retriever.aligner_, "warp_weight", 1.0)  # the step weights stay the retriever's
-    aligner = EncodedAligner(encoder, DEFAULT_SIGMA, backend, warp)
-    encoded = aligner.encode(retriever.example_frames_, retriever.example_lengths_)
     if isinstance(sigma, str):
+        encoded = EncodedAligner(encoder, DEFAULT_SIGMA).encode(retriever.example_frames_, retriever.example_lengths_)
         sigma = adaptive_sigma(encoded, retriever.example_lengths_, rule=sigma, factor=retriever.sigma_factor)
     aligner = EncodedAligner(encoder, sigma, backend, warp)
     retriever.aligner_ = aligner
     retriever.sigma_ = aligner.sigma
-    # retrieval.loo_scores takes sigma and backend from the aligner and DTAK's frames as given
-    retriever.loo_scores_ = loo_scores(encoded, retriever.example_lengths_, aligner)
-    retriever.default_threshold_ = float(torch.quantile(retriever.loo_scores_, retriever.default_quantile))
+    if len(retriever.examples_) > 1:  # loo_scores encodes the examples through aligner.pairwise
+        retriever.loo_scores_ = loo_scores(retriever.example_frames_, retriever.example_lengths_, aligner)
+        retriever.default_threshold_ = examples_threshold(retriever.loo_scores_, retriever.default_quantile,
+                                                          retriever.default_factor)
+    return retriever
+
+
+def negative_windows(retriever) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Negatives for :func:`train_encoder` from a fitted retriever's corpus, unlabelled.
+
+    Returns the reduced streams of every session with the retriever's region, and for each the
+    ``(W, 2)`` windows ``[start, length]`` of its candidate segments that the prefilter passes,
+    minus those overlapping one of the target's examples (:meth:`GestureRetriever.prefiltered`);
+    sessions left with no window are dropped.
+    """
+    from ..reduce import reduce_span
+
+    streams, windows = [], []
+    for name in retriever.corpus_.names:
+        if retriever.region_ not in retriever._read(name).regions:
+            continue
+        red, seg, passed = retriever.prefiltered(name)
+        s, l = passed.nonzero(as_tuple=True)
+        start, length = seg.starts[s], seg.lengths[l]
+        ok = start + length <= len(red)
+        fps = retriever._region(name)[1]
+        for ex in retriever.examples_:
+            if ex.session == name:
+                lo, hi = reduce_span(red, round(ex.start * fps), round(ex.end * fps))
+                ok &= (start + length <= lo) | (start >= hi)
+        if ok.any():
+            streams.append(red.frames.float())
+            windows.append(torch.stack([start[ok], length[ok]], 1))
+    return streams, windows
+
+
+class AlignerEnsemble(nn.Module):
+    """The weighted mean of several aligners' DTAK over the same segments and examples: a drop-in
+    for :class:`~torchgesture.dtak.MultiScaleDTAK` (``forward`` → ``(S, L, E)``) whose parts are
+    passed in, e.g. DTAK on the raw angles and on the embeddings of one or more encoders.
+
+    ``sigma`` and ``warp_weight`` are the first part's (the parts must share the warp weight);
+    ``pairwise`` (the leave-one-out scores of the examples) is the same weighted mean of the
+    parts' example-vs-example DTAK.
+
+    >>> from torchgesture.dtak import MultiScaleDTAK
+    >>> a = AlignerEnsemble([MultiScaleDTAK(1.0, warp_weight=0.0), EncodedAligner(FrameEncoder(3), warp_weight=0.0)])
+    >>> a(torch.zeros(10, 3), torch.arange(4), torch.tensor([3, 5]), torch.zeros(2, 4, 3)).shape
+    torch.Size([4, 2, 2])
+    """
+
+    def __init__(self, aligners: Sequence[nn.Module], weights: Sequence[float] | None = None):
+        super().__init__()
+        if not aligners:
+            raise ValueError("AlignerEnsemble needs at least one aligner")
+        weights = [1.0] * len(aligners) if weights is None else [float(w) for w in weights]
+        if len(weights) != len(aligners) or any(not (math.isfinite(w) and w >= 0) for w in weights) or not sum(weights):
+            raise ValueError(f"weights must be {len(aligners)} non-negative numbers, not all zero; got {weights}")
+        warps = {float(getattr(a, "warp_weight", 1.0)) for a in aligners}
+        if len(warps) > 1:
+            raise ValueError(f"the aligners must share one warp weight, got {sorted(warps)}")
+        self.parts = nn.ModuleList(aligners)
+        total = sum(weights)
+        self.weights = [w / total for w in weights]
+        self.sigma, self.warp_weight = float(aligners[0].sigma), warps.pop()
+
+    def forward(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor, examples: torch.Tensor,
+                example_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        return sum(w * a(stream, starts, lengths, examples, example_lengths) for w, a in zip(self.weights, self.parts))
+
+    def pairwise(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
+                 y_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """The weighted mean of the parts' :func:`~torchgesture.dtak.cdist_dtak` → ``(N, M)``."""
+        def one(a):
+            if hasattr(a, "pairwise"):
+                return a.pairwise(x, y, x_lengths, y_lengths)
+            return cdist_dtak(x, y, a.sigma, x_lengths, y_lengths, backend=getattr(a, "backend", "auto"),
+                              warp_weight=self.warp_weight)
+        return sum(w * one(a) for w, a in zip(self.weights, self.parts))
+
+    def extra_repr(self) -> str:
+        return "weights=[" + ", ".join(f"{w:g}" for w in self.weights) + "]"
+
+
+class LearnedAligner(nn.Module):
+    """A retriever part that learns its frame space: at :meth:`GestureRetriever.fit
+    <torchgesture.retrieval.GestureRetriever.fit>` it trains ``n_encoders`` :class:`FrameEncoder`
+    (seeds ``seed``, ``seed + 1``, ...) on the fitted retriever (:meth:`fit_retriever`) and is
+    replaced, as ``aligner_``, by an :class:`AlignerEnsemble`: ``raw_weight`` × DTAK on the raw
+    (z-normalised) angles + the rest shared equally by DTAK on each encoder's embeddings.
+
+    Training data (no label beyond the examples file): the target's reduced examples as
+    positives; prefilter-passing candidate windows of every session of the corpus, away from the
+    target's examples, as negatives (:func:`negative_windows`); the contrast gestures' examples as
+    hard negatives. The search then runs the usual hard, fast DTAK on the embeddings. One encoder
+    trained on a handful of examples varies from seed to seed (it memorises them within tens of
+    steps); averaging two with the raw DTAK measured steadier (``docs/learned-retrieval.md``).
+
+    Args:
+        steps: training steps per encoder (:func:`train_encoder`).
+        n_encoders: how many encoders to train and average.
+        raw_weight: the raw-angle DTAK's share of the score (0: embeddings only).
+        sigma: the raw-angle kernel width (the retriever's ``sigma_rule`` replaces it at fit).
+        encoder_sigma: the kernel width on the unit-sphere embeddings.
+        warp_weight: DTAK's warping-step weight (the retriever's default, 0).
+        seed: the first training seed (same seeds, same encoders).
+        backend: the DTAK backend.
+        train_options: more keyword arguments of :func:`train_encoder` (``dim``, ``scale``, ...).
+
+    >>> LearnedAligner(steps=30)
+    LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0)
+    """
+
+    def __init__(self, steps: int = DEFAULT_STEPS, n_encoders: int = 2, raw_weight: float = 0.5, sigma: float = 1.0,
+                 encoder_sigma: float = DEFAULT_SIGMA, warp_weight: float = 0.0, seed: int = 0,
+                 backend: str = "auto", **train_options):
+        super().__init__()
+        for name, value in (("steps", steps), ("n_encoders", n_encoders)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name, value in (("sigma", sigma), ("encoder_sigma", encoder_sigma)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if not (isinstance(raw_weight, (int, float)) and 0 <= raw_weight < 1):
+            raise ValueError(f"raw_weight must be in [0, 1), got {raw_weight!r}")
+        self.steps, self.n_encoders, self.raw_weight = steps, n_encoders, float(raw_weight)
+        self.sigma, self.encoder_sigma = float(sigma), float(encoder_sigma)
+        self.seed, self.backend = seed, backend
+        self.warp_weight = _check_warp(warp_weight)
+        self.train_options = train_options
+
+    def fit_retriever(self, retriever, progress: bool = False) -> nn.Module:
+        """Train the encoders on ``retriever`` (fitted up to its aligner) → the fitted aligner: an
+        :class:`AlignerEnsemble`, or the :class:`EncodedAligner` alone for one encoder and
+        ``raw_weight=0``."""
+        from ..dtak import MultiScaleDTAK
+
+        streams, windows = negative_windows(retriever)
+        if not streams:
+            raise ValueError(f"no candidate window outside the {retriever.label_!r} examples to learn negatives from")
+        hard = [f[i, :n] for f, lengths in retriever.contrast_frames_.values() for i, n in enumerate(lengths.tolist())]
+        encoded = []
+        for k in range(self.n_encoders):
+            encoder, module = train_encoder(retriever.example_frames_, retriever.example_lengths_, streams,
+                                            windows=windows, hard_negatives=hard, steps=self.steps,
+                                            sigma=self.encoder_sigma, seed=self.seed + k, progress=progress,
+                                            return_module=True, **self.train_options)
+            encoded.append(EncodedAligner(encoder, self.encoder_sigma, self.backend, self.warp_weight))
+            encoded[-1].history = module.history
+        if self.raw_weight == 0 and len(encoded) == 1:
+            return encoded[0]
+        parts = [MultiScaleDTAK(self.sigma, self.backend, self.warp_weight)] if self.raw_weight else []
+        weights = ([self.raw_weight] if self.raw_weight else []) + [(1 - self.raw_weight) / len(encoded)] * len(encoded)
+        return AlignerEnsemble(parts + encoded, weights)
+
+    def forward(self, *args, **kwargs):
+        raise RuntimeError("LearnedAligner scores nothing itself: GestureRetriever.fit replaces it by the trained "
+                           "aligner (retriever.aligner_)")
+
+    def extra_repr(self) -> str:
+        return (f"steps={self.steps}, n_encoders={self.n_encoders}, raw_weight={self.raw_weight:g}, "
+                f"encoder_sigma={self.encoder_sigma:g}, warp_weight={self.warp_weight:g}, seed={self.seed}")
+
+
+def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int = 2, raw_weight: float = 0.5,
+                      contrast: bool = False, encoder_options: dict | None = None, **options):
+    """:meth:`GestureRetriever.default(**options) <torchgesture.retrieval.GestureRetriever.default>`
+    with a :class:`LearnedAligner` (its warp weight; the raw-angle σ still from the ``sigma`` rule)
+    in the aligner slot; ``encoder_options`` go to the :class:`LearnedAligner` (``encoder_sigma``,
+    and :func:`train_encoder`'s ``dim``, ``gamma``, ...). Contrast is off by default: the contrast
+    gestures' examples already serve as hard negatives in training, and rejecting by them lowered
+    the search F on the development corpora (``docs/learned-retrieval.md``).
+
+    >>> learned_retriever(steps=30).aligner
+    LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0)
+    """
+    from ..retrieval import GestureRetriever
+
+    retriever = GestureRetriever.default(contrast=contrast, **options)
+    retriever.aligner = LearnedAligner(steps, n_encoders, raw_weight, sigma=retriever.aligner.sigma,
+                                       warp_weight=retriever.aligner.warp_weight, seed=seed,
+                                       backend=retriever.aligner.backend, **(encoder_options or {}))
     return retriever

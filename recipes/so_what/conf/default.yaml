@@ -68,3 +68,6 @@ encoder_sigma: 0.5            # DTAK kernel width on the unit-sphere embeddings
 encoder_gamma: 0.05           # soft-DTAK smoothing
 encoder_temperature: 0.05     # InfoNCE temperature
 encoder_seed: 0
+encoder_count: 2              # encoders trained and averaged (learned_retriever's default)
+encoder_raw_weight: 0.5       # the raw-angle DTAK's share of the learned retriever's score
+encoder_contrast: false       # contrast in the learned retriever's decision (off: it lowered the F there)
