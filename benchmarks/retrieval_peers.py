@@ -392,9 +392,20 @@ def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> t
     parts = [f"{m} {margins[m].mean():+.3f} (≥ +0.1 on {int((margins[m] >= 0.1).sum())} of {n} seeds)"
              for m in TG_METHODS]
     return met, (f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1 over the better peer). Over {n} Bandai-Namco "
-                 f"corpora (seeds {min(seeds)}–{max(seeds)}: other example draws and other streams from the same clips) "
+                 f"corpora (seeds {_seed_names(seeds)}: other example draws and other streams from the same clips) "
                  f"the mean margin of the mean search F over the better end-to-end peer is " + "; ".join(parts)
-                 + f" ([across corpus seeds](#across-corpus-seeds)). {one}")
+                 + f" ([across corpus seeds](results-peers.md#across-corpus-seeds)). {one}")
+
+
+def _seed_names(seeds) -> str:
+    """``[0, 6, 7, 8, 9]`` → ``"0, 6–9"``."""
+    runs, out = [], sorted(seeds)
+    for k in out:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    return ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in runs)
 
 
 def seeds_table(seeds: dict[int, list[dict]]) -> str:
@@ -720,7 +731,7 @@ def _seeds_text(seeds: dict[int, list[dict]] | None) -> str:
         return ""
     return f"""## Across corpus seeds
 
-The same end-to-end protocol on {len(seeds)} Bandai-Namco corpora built with seeds {min(seeds)}–{max(seeds)}
+The same end-to-end protocol on {len(seeds)} Bandai-Namco corpora built with seeds {_seed_names(seeds)}
 (`build_bandai_corpus(seed=...)`: another draw of the 6 example clips per target, the other clips
 shuffled over other tune and search streams; seed 0 is the corpus of the tables above). One
 corpus's bye, byebye and guide F rest on 4–5 search clips each, so a single seed moves a mean F by

@@ -96,5 +96,6 @@ def test_verdict_over_seeds_uses_the_mean_margin(rp):
     assert met and "tg learned +0.137 (≥ +0.1 on 2 of 3 seeds)" in words and "tg +0.050 (≥ +0.1 on 0 of 3" in words
     # a single corpus decides on its own margins
     assert rp.verdict(seeds[1])[0] is False and rp.verdict(seeds[0])[0] is True
+    assert "seeds 0–2:" in words and rp._seed_names([0, 6, 7, 8, 9, 11]) == "0, 6–9, 11"
     table = rp.seeds_table(seeds)
     assert "| **mean ± sd** |" in table and "| a |" in table and "| 2 | 0.600 |" in table
