@@ -45,9 +45,9 @@ from .._runtime import torch_threads
 __all__ = [
     "AlignerEnsemble",
     "DEFAULT_SIGMA",
+    "DEFAULT_STEPS",
     "ContrastiveBatches",
     "EncodedAligner",
-    "DEFAULT_STEPS",
     "EncoderTraining",
     "FrameEncoder",
     "LearnedAligner",
