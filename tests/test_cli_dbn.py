@@ -1,6 +1,8 @@
 """`torchgesture train-dbn` and `torchgesture synthesize` on a tiny generated corpus."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import soundfile
@@ -83,6 +85,32 @@ def test_train_dbn_reports(corpus, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "not_in_corpus" in text and "speaking frames" in text and "nod" in text
     assert ConstrainedDBN.load(out).motion_norm is None
+
+
+def test_train_dbn_exclusive_chain_and_mean_prior(corpus, tmp_path, capsys):
+    root, det = corpus
+    out = tmp_path / "x.pt"
+    assert main(["train-dbn", str(root), "--detections", str(det), "--region", "head", "--out", str(out),
+                 "--states", "6", "--exclusive", "2", "--left-to-right", "--mean-prior", "inf", "--max-iter", "3",
+                 "--quiet"]) == 0
+    assert "6 states (2 exclusive per gesture)" in capsys.readouterr().out
+    model = ConstrainedDBN.load(out)
+    assert model.exclusive_states == {"nod": 2, "shake": 2} and model.left_to_right and model.mean_prior == math.inf
+    # shared states first, then nod's block, then shake's: "none" never enters a gesture's states
+    assert torch.all(model.prior_[0, 2:] == 0) and torch.all(model.transition_[0][:, 2:] == 0)
+    # the exclusive states' motion means stayed where they started (frozen by the infinite prior)
+    assert torch.equal(model.motion_mean_[2:], model.motion_mean_prior_[2:])
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--left-to-right"], "--exclusive: --left-to-right and --mean-prior act on exclusive states"),
+    (["--exclusive", "3"], "--exclusive: exclusive_states"),
+])
+def test_train_dbn_structure_errors(corpus, tmp_path, capsys, extra, message):
+    root, det = corpus
+    assert main(["train-dbn", str(root), "--detections", str(det), "--region", "head", "--out",
+                 str(tmp_path / "x.pt"), "--states", "5", "--max-iter", "1", "--quiet", *extra]) == 2
+    assert message in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
 
 
 def test_constraints_paint_highest_score_last():
