@@ -397,3 +397,21 @@ def test_bandai_waves(bandai2, tmp_path):
     r = GestureRetriever.default().fit(tmp_path, examples, "wave_right", "hands")
     prf = precision_recall_f(r.retrieve(["search"]), truth, "wave_right")
     assert prf.recall == 1.0 and prf.precision >= 0.5, prf
+
+
+def test_has_region_reads_a_session_once(tmp_path, monkeypatch):
+    from torchgesture.io.npz import write_npz
+
+    g = torch.Generator().manual_seed(0)
+    write_npz(tmp_path / "a.npz", {"head": 5 * torch.randn(300, 3, generator=g)}, 30.0)
+    write_npz(tmp_path / "b.npz", {"hands": torch.randn(300, 12, generator=g)}, 30.0)
+    r = GestureRetriever.default().fit(tmp_path, [Span(1, 2, "nod", "a"), Span(4, 5, "nod", "a")], "nod", "head")
+    r.forget("a")
+    reads = []
+    read = r._read
+    monkeypatch.setattr(r, "_read", lambda name: reads.append(name) or read(name))
+    assert r.has_region("a") and not r.has_region("b")
+    r.prefiltered("a")  # the stream has_region cached: no second read
+    assert reads == ["a", "b"]
+    with pytest.raises(RuntimeError, match="not fitted"):
+        GestureRetriever.default().has_region("a")

@@ -52,7 +52,7 @@ __all__ = [
     "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "SessionScores", "FoldResult",
     "ThresholdFit",
     "greedy_nms", "candidate_spans", "apply_threshold", "best_threshold", "fit_threshold",
-    "loo_scores", "examples_threshold", "GestureRetriever",
+    "loo_scores", "pairwise_dtak", "examples_threshold", "GestureRetriever",
 ]
 
 #: Region of each of the paper's gestures (other labels: any region, see ``contrast_labels``).
@@ -365,16 +365,23 @@ def loo_scores(examples: torch.Tensor, example_lengths: torch.Tensor, aligner: n
     E = examples.shape[0]
     if E < 2:
         raise ValueError("leave-one-out scores need at least two examples")
-    from .dtak import cdist_dtak
-
-    if hasattr(aligner, "pairwise"):  # its own frame space (models.encoder.EncodedAligner, AlignerEnsemble)
-        sim = aligner.pairwise(examples, examples, example_lengths, example_lengths).double()
-    else:
-        sim = cdist_dtak(examples, examples, aligner.sigma, example_lengths, example_lengths,
-                         backend=getattr(aligner, "backend", "auto"),
-                         warp_weight=getattr(aligner, "warp_weight", 1.0)).double()
+    sim = pairwise_dtak(aligner, examples, examples, example_lengths, example_lengths).double()
     off = sim[~torch.eye(E, dtype=torch.bool)].reshape(E, E - 1)
     return _median(off, -1)
+
+
+def pairwise_dtak(aligner: nn.Module, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
+                  y_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """``(N, M)`` DTAK between padded sequences as ``aligner`` scores them: its own ``pairwise``
+    when it has one (an aligner with its own frame space, e.g.
+    :class:`~torchgesture.models.encoder.EncodedAligner`), else :func:`~torchgesture.dtak.cdist_dtak`
+    with its ``sigma``, ``backend`` and ``warp_weight``."""
+    if hasattr(aligner, "pairwise"):
+        return aligner.pairwise(x, y, x_lengths, y_lengths)
+    from .dtak import cdist_dtak
+
+    return cdist_dtak(x, y, aligner.sigma, x_lengths, y_lengths, backend=getattr(aligner, "backend", "auto"),
+                      warp_weight=getattr(aligner, "warp_weight", 1.0))
 
 
 def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float = 0.9) -> float:
@@ -585,9 +592,23 @@ class GestureRetriever(nn.Module):
     def _region(self, name: str) -> tuple[torch.Tensor, float]:
         """The session's z-normalised region ``(T, D)`` and fps (cached)."""
         if name not in self._streams:
-            session = self._read(name)
-            self._streams[name] = (self.normalizer.transform(self._features(session)), session.fps)
+            self._cache_region(name, self._read(name))
         return self._streams[name]
+
+    def _cache_region(self, name: str, session: Session) -> None:
+        self._streams[name] = (self.normalizer.transform(self._features(session)), session.fps)
+
+    def has_region(self, name: str) -> bool:
+        """Whether session ``name`` has the fitted region; a session that has it is read once
+        here and its stream cached for the scoring."""
+        self._check_fitted()
+        if name in self._streams:
+            return True
+        session = self._read(name)
+        if self.region_ not in session.regions:
+            return False
+        self._cache_region(name, session)
+        return True
 
     def _read(self, name: str) -> Session:
         from .io import read_motion

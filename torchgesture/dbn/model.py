@@ -604,12 +604,13 @@ class ConstrainedDBN:
         self.speech_mean_, self.speech_cov_, self.motion_mean_, self.motion_cov_ = sm, cs, mm, cm
         self._n_reseeded = self._reseed(weight)
 
+    def _exclusive(self) -> torch.Tensor:
+        """``(S,)`` bool: the states reserved for one constraint."""
+        return ~self._allowed().all(0)
+
     def _prior_states(self) -> torch.Tensor:
         """``(S,)`` bool: the states whose motion mean ``mean_prior`` holds (the exclusive ones)."""
-        out = torch.zeros(self.n_states, dtype=torch.bool)
-        if self.mean_prior > 0:
-            out[[s for block in self._chains() for s in block]] = True
-        return out
+        return self._exclusive() if self.mean_prior > 0 else torch.zeros(self.n_states, dtype=torch.bool)
 
     def _apply_mean_prior(self, mean: torch.Tensor, cov: torch.Tensor, weight: torch.Tensor):
         """The MAP update of the prior states from their ML mean and covariance (about that mean):
@@ -644,9 +645,7 @@ class ConstrainedDBN:
         held at theirs: they are neither split nor re-seeded."""
         allowed = self._allowed()
         weight = weight.clone()
-        fixed = self._prior_states()
-        if self.left_to_right:
-            fixed[[s for chain in self._chains() for s in chain]] = True
+        fixed = self._exclusive() & (self.left_to_right or self.mean_prior > 0)
         count = 0
         for s in torch.nonzero(weight < _EMPTY).flatten().tolist():
             same = (allowed == allowed[:, s:s + 1]).all(0) & (weight >= 2 * _EMPTY) & ~fixed

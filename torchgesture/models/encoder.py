@@ -38,7 +38,7 @@ from torch.nn import functional as F
 from ..dtak import _check_warp, adaptive_sigma, cdist_dtak, multiscale_dtak
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
-from ..retrieval import examples_threshold, loo_scores
+from ..retrieval import examples_threshold, loo_scores, pairwise_dtak
 from ..soft_dtak import soft_cdist_dtak
 from .._runtime import torch_threads
 
@@ -545,7 +545,7 @@ def negative_windows(retriever) -> tuple[list[torch.Tensor], list[torch.Tensor]]
 
     streams, windows = [], []
     for name in retriever.corpus_.names:
-        if retriever.region_ not in retriever._read(name).regions:
+        if not retriever.has_region(name):
             continue
         red, seg, passed = retriever.prefiltered(name)
         s, l = passed.nonzero(as_tuple=True)
@@ -598,13 +598,8 @@ class AlignerEnsemble(nn.Module):
 
     def pairwise(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
                  y_lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """The weighted mean of the parts' :func:`~torchgesture.dtak.cdist_dtak` → ``(N, M)``."""
-        def one(a):
-            if hasattr(a, "pairwise"):
-                return a.pairwise(x, y, x_lengths, y_lengths)
-            return cdist_dtak(x, y, a.sigma, x_lengths, y_lengths, backend=getattr(a, "backend", "auto"),
-                              warp_weight=self.warp_weight)
-        return sum(w * one(a) for w, a in zip(self.weights, self.parts))
+        """The weighted mean of the parts' :func:`~torchgesture.retrieval.pairwise_dtak` → ``(N, M)``."""
+        return sum(w * pairwise_dtak(a, x, y, x_lengths, y_lengths) for w, a in zip(self.weights, self.parts))
 
     def extra_repr(self) -> str:
         return "weights=[" + ", ".join(f"{w:g}" for w in self.weights) + "]"
