@@ -24,15 +24,15 @@ Issue #4 (measure the DBN) and issue #7 (compare it with the Lightning GRU), on 
    speech) is a real-speech reference for the speed statistics (and, for the record, its CCA).
 
 Generators: ``DBN (Viterbi)`` (the default synthesis) and ``DBN (MMSE)`` are one trained DBN
-with the two synthesis methods; ``GRU`` is :class:`~torchgesture.models.GRUGenerator`; all with
+with the two synthesis methods; ``DBN (exclusive, deltas)`` is the DBN of :data:`FIDELITY`
+(exclusive states with held means, deltas, MLPG); ``GRU`` is :class:`~torchgesture.models.GRUGenerator`; all with
 the default slerp smoothing (0.03 s). An ablation of the DBN (shared vs exclusive states;
 Viterbi, MMSE or a posterior sample; smoothing 0.1 vs 0.03 s; speech stream weight 1 or 0.3)
 runs the same fidelity test on the BEAT2 speech. A *ceiling* runs the detectors over the planted
 gestures of the training sessions back to back: the detections per minute of real gestures,
 and the ratio a generator of nothing but real gestures would reach. *Over corpus seeds*
 (``--seeds``, default 0-7): the fidelity test of the DBN variants of :data:`VARIANTS` (shared,
-exclusive states, left-to-right chains, speech weight, minimum durations, a prior on the
-exclusive states' motion means) on a new corpus,
+exclusive states with their motion means held, deltas) on a new corpus,
 retrieval and DBN per seed, and how many of the (seed, gesture) goals each meets. Seeds are
 fixed (corpus, k-means, Lightning). Writes section ``synthesis`` of docs/results.md and two
 figures (``synthesis_fidelity.png``, ``synthesis_trajectories.png``).
@@ -70,7 +70,12 @@ GESTURES = {"head": ("nod", "shake"), "hands": ("so_what", "to_fro", "regress")}
 GOALS = {"nod": 3.0, "shake": 3.0, "so_what": 2.0, "to_fro": 2.0, "regress": 2.0}
 #: BEAT2 takes whose speech drives the fidelity test; the first has recorded motion too.
 BEAT2_TAKES = ("2_scott_0_1_1", "2_scott_0_2_2", "2_scott_0_3_3", "2_scott_0_4_4", "2_scott_0_5_5")
-GENERATORS = ("DBN (Viterbi)", "DBN (MMSE)", "GRU")
+GENERATORS = ("DBN (Viterbi)", "DBN (MMSE)", "DBN (exclusive, deltas)", "GRU")
+#: The DBN options of ``DBN (exclusive, deltas)``, the variant that met the most goals over the
+#: corpus seeds (docs/dbn.md): per region 16 states, 6 (head) or 4 (hands) reserved for each
+#: gesture with their motion means held at their k-means centres, 4 shared; motion with deltas,
+#: synthesized by MLPG.
+FIDELITY = {"exclusive": {"head": 6, "hands": 4}, "shared": 4, "mean_prior": math.inf, "deltas": True}
 #: DBN variants of the ablation: (exclusive states per gesture, method, smoothing in s, speech
 #: stream weight); the last two down-weight the speech (``synthesize(speech_weight=)``).
 ABLATION = (tuple((e, m, tau, 1.0) for e in (0, 4) for m in ("viterbi", "mmse", "sample") for tau in (0.1, 0.03))
@@ -79,22 +84,15 @@ ABLATION = (tuple((e, m, tau, 1.0) for e in (0, 4) for m in ("viterbi", "mmse", 
 #: options: ``exclusive`` states per gesture and ``shared`` states (an int, or ``{region: int}``;
 #: without ``shared`` the model has ``Config.n_states`` states in all), the rest go to
 #: :class:`~torchgesture.dbn.ConstrainedDBN`.
-E4 = {"exclusive": 4, "shared": {"head": 8, "hands": 4}}  # 16 states in all, as the paper's
+#: (The chains, speech weights, minimum durations and the other splits measured before deltas
+#: existed are in docs/dbn.md; none came near the rows kept here.)
 SPLIT = {"exclusive": {"head": 6, "hands": 4}, "shared": {"head": 4, "hands": 16}}
 VARIANTS = (
     ("16 shared (default)", {"shared": 16}, {}),
-    ("16 shared, speech weight 0.3", {"shared": 16}, {"speech_weight": 0.3}),
-    ("exclusive 4 + 8 / 4 shared", E4, {}),
-    ("exclusive 4 + 8 / 4 shared, speech weight 0.3", E4, {"speech_weight": 0.3}),
-    ("chain 4 + 8 / 4 shared", E4 | {"left_to_right": True}, {}),
-    ("exclusive 6 / 4 + 4 / 16 shared", SPLIT, {}),
-    ("chain 6 / 4 + 4 / 16 shared", SPLIT | {"left_to_right": True}, {}),
-    ("chain 6 / 4 + 4 / 16 shared, time segmentation", SPLIT | {"left_to_right": True, "segmentation": "time"}, {}),
-    ("chain 6 / 4 + 4 / 16 shared, speech weight 0.3", SPLIT | {"left_to_right": True}, {"speech_weight": 0.3}),
-    ("chain 6 / 4 + 4 / 16 shared, min duration 0.5", SPLIT | {"left_to_right": True}, {"min_duration": 0.5}),
-    ("exclusive 4 + 8 / 4 shared, mean prior ∞", E4 | {"mean_prior": math.inf}, {}),
     ("exclusive 6 / 4 + 4 / 16 shared, mean prior ∞", SPLIT | {"mean_prior": math.inf}, {}),
-    ("chain 6 / 4 + 4 / 16 shared, mean prior ∞", SPLIT | {"left_to_right": True, "mean_prior": math.inf}, {}),
+    ("exclusive 6 / 4 + 4 shared, mean prior ∞", FIDELITY | {"deltas": False}, {}),
+    ("exclusive 6 / 4 + 4 shared, mean prior ∞, deltas", FIDELITY, {}),
+    ("16 shared, deltas", {"shared": 16, "deltas": True}, {}),
 )
 
 
@@ -182,7 +180,8 @@ def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> d
 
 # --------------------------------------------------------------------------------- training
 def train(corpus: Path, detections: dict, train_sessions: list[str], cfg: Config) -> dict:
-    """``{region: {"data": TrainingSequences, "DBN": ConstrainedDBN, "GRU": GRUGenerator}}``."""
+    """``{region: {"data": TrainingSequences, "DBN": ConstrainedDBN, "DBN (exclusive, deltas)":
+    ConstrainedDBN (:data:`FIDELITY`), "GRU": GRUGenerator}}``."""
     from torchgesture.dbn import ConstrainedDBN
     from torchgesture.features import ZNorm
     from torchgesture.generators import training_sequences
@@ -204,21 +203,23 @@ def train(corpus: Path, detections: dict, train_sessions: list[str], cfg: Config
                              verbose=cfg.progress)
         dbn.fit(speech, [norm.transform(m) for m in motion], constraint)
         t_dbn = time.perf_counter() - t0
+        fidelity_dbn = fit_dbn(data, train_sessions, cfg, norm=norm,
+                               **{k: v[region] if isinstance(v, dict) else v for k, v in FIDELITY.items()})
         t0 = time.perf_counter()
         gru = GRUGenerator(n_constraints=len(data.labels), max_epochs=cfg.gru_epochs, seed=cfg.seed, region=region,
                            constraint_labels=data.labels, fps=data.fps, chunk_frames=round(4 * data.fps))
         gru.fit(speech, motion, constraint)
         t_gru = time.perf_counter() - t0
         log(f"{region}: DBN {dbn.n_iter_} EM iterations in {t_dbn:.0f} s; GRU {gru.n_epochs_} epochs in {t_gru:.0f} s")
-        out[region] = {"data": data, "DBN": dbn, "GRU": gru, "frames": frames, "constraint_frames": counts,
+        out[region] = {"data": data, "DBN": dbn, "DBN (exclusive, deltas)": fidelity_dbn, "GRU": gru, "frames": frames, "constraint_frames": counts,
                        "seconds": {"DBN": t_dbn, "GRU": t_gru}, "dbn_iter": dbn.n_iter_, "gru_epochs": gru.n_epochs_}
     return out
 
 
 def synthesizer(models: dict, name: str):
     """``f(speech, constraint, speaking) -> motion`` of one generator of a region."""
-    if name == "GRU":
-        return lambda s, c, sp: models["GRU"].synthesize(s, c, speaking=sp)
+    if name in ("GRU", "DBN (exclusive, deltas)"):
+        return lambda s, c, sp: models[name].synthesize(s, c, speaking=sp)
     method = "viterbi" if "Viterbi" in name else "mmse"
     return lambda s, c, sp: models["DBN"].synthesize(s, c, speaking=sp, method=method)
 
@@ -301,7 +302,7 @@ def fidelity(models: dict, detections: dict, speech: list[Speech], work: Path, t
                              "count": len(apply_threshold(cands, r.decision_threshold)),
                              "count_strict": len(apply_threshold(cands, max(r.decision_threshold, r.default_threshold_))),
                              "minutes": minutes[c]})
-        if tag == "beat2" and gen in ("DBN (Viterbi)", "GRU"):
+        if tag == "beat2" and gen in ("DBN (Viterbi)", "DBN (exclusive, deltas)", "GRU"):
             m.setdefault("clips", {})[gen] = {k: v for k, v in clips.items() if k.endswith(speech[0].name)}
     return rows
 
@@ -610,7 +611,7 @@ def figures(rows: list[dict], models: dict, speech: Speech, fidelity_png: Path, 
     fps = models["head"]["data"].fps
     n = min(speech.features.shape[0], round(20 * fps))
     t = torch.arange(n) / fps
-    gens = ["DBN (Viterbi)", "GRU"]
+    gens = ["DBN (Viterbi)", "DBN (exclusive, deltas)", "GRU"]
     fig, axes = plt.subplots(len(gens), 2, figsize=(11, 2.6 * len(gens)), sharex=True)
     for row, gen in zip(axes, gens):
         clips = models["head"]["clips"][gen]
@@ -704,6 +705,7 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
     speech_min = sum(s.minutes(fps) for s in res["speech"])
     head, hands = models["head"], models["hands"]
     met = {g: ratio(res["beat2"], "DBN (Viterbi)", g) >= GOALS[g] for g in GOALS}
+    met_fidelity = goals_met(res["beat2"], "DBN (exclusive, deltas)")
     out = [
         "## Speech-driven synthesis: constraint fidelity and plausibility (DBN vs GRU)", "",
         f"`python benchmarks/synthesis_eval.py` ({datetime.date.today().isoformat()}, {platform.machine()}, "
@@ -762,7 +764,8 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
                 "initialised by equal arcs of the oscillation phase (or of time, *time segmentation*); *min duration f*: "
                 "`synthesize(min_duration=f)`; *speech weight w*: `synthesize(speech_weight=w)`; *mean prior ∞*: the "
                 "exclusive states' motion means held at their initial means (k-means or the chain's phases) while EM "
-                "updates the rest (`ConstrainedDBN(mean_prior=math.inf)`).", "",
+                "updates the rest (`ConstrainedDBN(mean_prior=math.inf)`); *deltas*: the motion modelled with its "
+                "velocities and synthesized by MLPG (`ConstrainedDBN(deltas=True)`).", "",
                 seed_table(res["seed_rows"]), ""]
     if figs:
         out += [f"![detections per minute]({figs[0]})", "", f"![trajectories]({figs[1]})", ""]
@@ -773,8 +776,10 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
                 "*Speed*: mean over channels of the mean (and the standard deviation) of the angular speed "
                 "`|Δθ|·fps`. `retrieved`: the constraint from the detections in the held-out sessions.", "",
                 plausibility_table(res["plausibility"]), ""]
-    out.append(f"Goals met by the DBN (default synthesis: Viterbi, 0.03 s smoothing): {', '.join(g for g, ok in met.items() if ok) or 'none'}; not met: "
-               f"{', '.join(g for g, ok in met.items() if not ok) or 'none'}.")
+    for name, goals in (("the DBN (default synthesis: Viterbi, 0.03 s smoothing)", met),
+                        ("DBN (exclusive, deltas)", met_fidelity)):
+        out.append(f"Goals met by {name}: {', '.join(g for g, ok in goals.items() if ok) or 'none'}; not met: "
+                   f"{', '.join(g for g, ok in goals.items() if not ok) or 'none'}.")
     return "\n".join(out)
 
 

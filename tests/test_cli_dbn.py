@@ -102,6 +102,20 @@ def test_train_dbn_exclusive_chain_and_mean_prior(corpus, tmp_path, capsys):
     assert torch.equal(model.motion_mean_[2:], model.motion_mean_prior_[2:])
 
 
+def test_train_dbn_deltas_and_synthesize(corpus, tmp_path, capsys):
+    root, det = corpus
+    model_path, out = tmp_path / "d.pt", tmp_path / "d.npz"
+    assert main(["train-dbn", str(root), "--detections", str(det), "--region", "head", "--out", str(model_path),
+                 "--states", "4", "--deltas", "--max-iter", "3", "--quiet"]) == 0
+    assert "4 states, with deltas" in capsys.readouterr().out
+    model = ConstrainedDBN.load(model_path)
+    assert model.deltas and model.motion_mean_.shape == (4, 6)  # statics and their deltas
+    assert main(["synthesize", "--model", str(model_path), "--audio", str(root / "s0.wav"), "--constraint", "nod",
+                 "--out", str(out), "--region", "head"]) == 0
+    with np.load(out) as npz:
+        assert npz["head"].shape == (180, 3) and np.isfinite(npz["head"]).all()
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--left-to-right"], "--exclusive: --left-to-right and --mean-prior act on exclusive states"),
     (["--exclusive", "3"], "--exclusive: exclusive_states"),

@@ -14,9 +14,11 @@ from torchgesture.dbn import (
     DEFAULT_SMOOTHING,
     ConstrainedDBN,
     SlerpSmooth,
+    deltas,
     expand_durations,
     forward_backward,
     gaussian_log_prob,
+    mlpg,
     sample_paths,
     slerp_smooth,
     viterbi,
@@ -816,3 +818,104 @@ def test_fit_accepts_single_tensors_and_labels():
     assert model.speech_mean_.shape == (3, 4) and model.motion_cov_.shape == (3, 2, 2)
     with pytest.raises(ValueError, match="features, expected 4"):
         model.fit(s[0], m[0][:, :2], 0, warm_start=True)
+
+
+# --------------------------------------------------------------------------- deltas and MLPG
+def delta_operator(T: int) -> np.ndarray:
+    """The dense ``(T, T)`` matrix of :func:`deltas` (borders replicated), written out row by row."""
+    W = np.zeros((T, T))
+    for t in range(T):
+        W[t, min(t + 1, T - 1)] += 0.5
+        W[t, max(t - 1, 0)] -= 0.5
+    return W
+
+
+def test_deltas_matches_the_operator_and_rejects_bad_shapes():
+    x = torch.randn(9, 2, dtype=torch.float64)
+    torch.testing.assert_close(deltas(x), torch.from_numpy(delta_operator(9) @ x.numpy()))
+    assert deltas(x[:1]).abs().max() == 0  # one frame: no motion
+    with pytest.raises(ValueError, match=r"\(T, D\)"):
+        deltas(torch.zeros(4))
+
+
+@pytest.mark.parametrize("T", [1, 2, 3, 11])
+def test_mlpg_solves_the_weighted_least_squares(T):
+    rng = np.random.default_rng(T)
+    m, d = rng.normal(size=(T, 2)), rng.normal(size=(T, 2))
+    v, w = rng.uniform(0.1, 2.0, size=(T, 2)), rng.uniform(0.1, 2.0, size=(T, 2))
+    out = mlpg(*(torch.from_numpy(a) for a in (m, v, d, w)))
+    assert out.shape == (T, 2) and out.dtype == torch.float64
+    W = delta_operator(T)
+    for k in range(2):  # the normal equations, dense
+        P, Q = np.diag(1 / v[:, k]), np.diag(1 / w[:, k])
+        ref = np.linalg.solve(P + W.T @ Q @ W, P @ m[:, k] + W.T @ Q @ d[:, k])
+        np.testing.assert_allclose(out[:, k].numpy(), ref, rtol=1e-9, atol=1e-12)
+
+
+def test_mlpg_limits_and_errors():
+    T = 30
+    mean = torch.linspace(-1, 1, T, dtype=torch.float64).reshape(T, 1) ** 3
+    inf = torch.full_like(mean, math.inf)
+    one = torch.ones_like(mean)
+    # deltas without weight: the statics come back; consistent deltas of the statics change nothing
+    torch.testing.assert_close(mlpg(mean, one, torch.zeros_like(mean), inf), mean)
+    torch.testing.assert_close(mlpg(mean, one, deltas(mean), one * 1e-3), mean)
+    # statics held loosely at 0, deltas tight at a constant slope: a ramp of that slope about 0
+    # (inside; the replicated borders halve the slope their rows see)
+    ramp = mlpg(torch.zeros_like(mean), one * 1e6, torch.full_like(mean, 0.5), one * 1e-8)[:, 0]
+    torch.testing.assert_close((ramp[2:] - ramp[:-2])[2:-2] / 2, torch.full((T - 6,), 0.5, dtype=torch.float64), atol=0.02, rtol=0)
+    assert abs(float(ramp.mean())) < 0.01
+    with pytest.raises(ValueError, match="one shape"):
+        mlpg(mean, one, mean[:-1], one)
+    with pytest.raises(ValueError, match="> 0"):
+        mlpg(mean, one * 0, mean, one)
+
+
+def test_deltas_model_is_the_plain_model_on_appended_deltas():
+    s, m, c = planted(6, seed=3, T=60)
+    kw = {"n_states": 4, "n_constraints": 2, "seed": 0, "max_iter": 6}
+    dyn = ConstrainedDBN(**kw, deltas=True).fit(s, m, c)
+    augmented = [torch.cat([x, deltas(x.double()).float()], 1) for x in m]
+    plain = ConstrainedDBN(**kw).fit(s, augmented, c)
+    assert dyn.motion_mean_.shape == (4, 2 * DM) and dyn.mean_posture_.shape == (2 * DM,)
+    for name in PARAMS:
+        assert torch.equal(getattr(dyn, name), getattr(plain, name)), name
+    assert dyn.history_ == plain.history_
+    assert dyn.log_likelihood(s, m, c) == plain.log_likelihood(s, augmented, c)
+    with pytest.raises(ValueError, match=f"expected {DM}"):  # it takes the static motion
+        dyn.log_likelihood(s, augmented, c)
+
+
+def test_deltas_synthesis_is_mlpg_of_the_decoded_states():
+    s, m, c = planted(8, seed=4)
+    model = ConstrainedDBN(n_states=6, n_constraints=2, seed=0, max_iter=20, deltas=True).fit(s, m, c)
+    speech = planted(2, seed=5)[0][0]
+    path, _ = viterbi(model._emission(model._batches([speech], None, [torch.ones(len(speech), dtype=torch.long)])[0],
+                                      model._device_params(), with_motion=False),
+                      torch.ones(1, len(speech), dtype=torch.long), torch.tensor([len(speech)]), model.prior_, model.transition_)
+    mean = model.motion_mean_[path[0]]
+    var = torch.diagonal(model.motion_cov_, dim1=-2, dim2=-1)[path[0]]
+    ref = mlpg(mean[:, :DM], var[:, :DM], mean[:, DM:], var[:, DM:]).float()
+    out = model.synthesize(speech, 1, smoothing=0)
+    torch.testing.assert_close(out, ref)
+    assert out[:, 1].std() > 6  # the planted nod is still there
+    for method in ("mmse", "sample"):
+        other = model.synthesize(speech, 1, method=method, smoothing=0)
+        assert other.shape == (len(speech), DM) and bool(torch.isfinite(other).all())
+        assert np.corrcoef(other[:, 1].numpy(), out[:, 1].numpy())[0, 1] > 0.8, method
+
+
+def test_deltas_synthesis_eases_into_silence_and_round_trips(tmp_path):
+    s, m, c = planted(6, seed=6)
+    model = ConstrainedDBN(n_states=6, n_constraints=2, seed=0, max_iter=10, deltas=True, fps=30.0).fit(s, m, c)
+    speech = s[1]
+    speaking = torch.ones(len(speech), dtype=torch.bool)
+    speaking[40:80] = False
+    out = model.synthesize(speech, 1, speaking=speaking, smoothing=0)
+    rest = model.mean_posture_[:DM].float()
+    assert (out[55:65] - rest).abs().max() < 1.0  # deep in the silence: the average posture
+    assert (out[40] - rest).abs().max() > (out[60] - rest).abs().max()  # eased into, not jumped to
+    model.save(tmp_path / "dyn.pt")
+    back = ConstrainedDBN.load(tmp_path / "dyn.pt")
+    assert back.deltas
+    torch.testing.assert_close(back.synthesize(speech, 1, speaking=speaking), model.synthesize(speech, 1, speaking=speaking))

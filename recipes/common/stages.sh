@@ -281,12 +281,17 @@ stage_6() {  # train_dbn: on the detections of every gesture of the region (dbn_
   # one detections file, without the held-out session
   { head -n 1 "${files[0]}"; tail -q -n +2 "${files[@]}" | { grep -v "^$held," || true; }; } > "$dir/detections.csv"
   # the same inputs give the same model: take a sibling's instead of training it again
-  { cat "$dir/detections.csv"; (cd "$train" && ls); echo "$region $dbn_states $dbn_iterations $dbn_covariance $dbn_seed"
+  local structure=()  # dbn_exclusive states per gesture (0: all shared, the paper's), their mean prior, deltas
+  [ "$dbn_exclusive" != 0 ] && structure+=(--exclusive "$dbn_exclusive" --mean-prior "$dbn_mean_prior")
+  [ "$dbn_deltas" = true ] && structure+=(--deltas)
+  { cat "$dir/detections.csv"; (cd "$train" && ls)
+    echo "$region $dbn_states $dbn_iterations $dbn_covariance $dbn_seed ${structure[*]}"
   } | sha1sum | cut -c1-16 > "$dir/inputs.id"
   reuse_sibling_model 6 dbn || true
   if [ ! -f "$dir/model.pt" ]; then
     tg train-dbn "$train" --detections "$dir/detections.csv" --region "$region" --states "$dbn_states" \
-      --max-iter "$dbn_iterations" --covariance "$dbn_covariance" --seed "$dbn_seed" --quiet --out "$dir/model.pt"
+      --max-iter "$dbn_iterations" --covariance "$dbn_covariance" --seed "$dbn_seed" "${structure[@]}" --quiet \
+      --out "$dir/model.pt"
   fi
   wrote "$dir/sources.txt" "$dir/detections.csv" "$dir/model.pt"
 }

@@ -45,6 +45,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mean-prior", type=_kappa, default=0.0, metavar="KAPPA",
                         help="with --exclusive: a MAP prior of KAPPA pseudo-frames holding the exclusive states' "
                              "motion means at their initial values ('inf' freezes them; default 0: plain EM)")
+    parser.add_argument("--deltas", action="store_true",
+                        help="model the motion with its velocities and synthesize smooth trajectories from them "
+                             "(MLPG) instead of holding each state's mean (docs/dbn.md)")
     parser.add_argument("--fps", type=float, default=None,
                         help="frame rate of the model (default: the first session's; others are resampled)")
     parser.add_argument("--no-znorm", action="store_true", help="train on raw degrees instead of z-scores")
@@ -93,7 +96,7 @@ def run(args) -> int:
         model = ConstrainedDBN(n_states=args.states, n_constraints=len(labels), covariance=args.covariance,
                                seed=args.seed, max_iter=args.max_iter, tol=args.tol, reg_covar=args.reg_covar,
                                verbose=not args.quiet, region=args.region, constraint_labels=labels, fps=fps,
-                               motion_norm=norm, **structure)
+                               motion_norm=norm, deltas=args.deltas, **structure)
     except ValueError as err:
         raise FormatError("--exclusive", str(err)) from None
     try:
@@ -104,7 +107,7 @@ def run(args) -> int:
     counts = Counter(torch.cat(constraint).tolist())
     frames = sum(counts.values())
     used = ", ".join(f"{label} {counts.get(i, 0)}" for i, label in enumerate(labels))
-    kept = f" ({args.exclusive} exclusive per gesture)" if args.exclusive else ""
+    kept = (f" ({args.exclusive} exclusive per gesture)" if args.exclusive else "") + (", with deltas" if args.deltas else "")
     print(f"{args.out}: {args.region} DBN, {args.states} states{kept}, constraints {labels}; {frames} speaking frames "
           f"({frames / fps / 60:.1f} min at {fps:g} fps; {used}) in {len(speech)} runs; {model.n_iter_} EM iterations, "
           f"log-likelihood per frame {model.history_[-1] / frames:.3f}{'' if model.converged_ else ' (not converged)'}")

@@ -5,14 +5,16 @@ from .inference import (
            DEFAULT_SMOOTHING,
            ForwardBackward,
            SlerpSmooth,
+           deltas,
            expand_durations,
            forward_backward,
            gaussian_log_prob,
+           mlpg,
            sample_paths,
            slerp_smooth,
            viterbi,
 )
 from .model import ConstrainedDBN
 
-__all__ = ["DEFAULT_SMOOTHING", "ConstrainedDBN", "ForwardBackward", "SlerpSmooth", "expand_durations", "forward_backward", "gaussian_log_prob",
-           "sample_paths", "slerp_smooth", "viterbi"]
+__all__ = ["DEFAULT_SMOOTHING", "ConstrainedDBN", "ForwardBackward", "SlerpSmooth", "deltas", "expand_durations", "forward_backward",
+           "gaussian_log_prob", "mlpg", "sample_paths", "slerp_smooth", "viterbi"]

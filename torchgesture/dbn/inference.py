@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from ..rotations import (
@@ -30,7 +31,7 @@ from ..rotations import (
     quaternion_to_matrix,
 )
 
-__all__ = ["DEFAULT_SMOOTHING", "ForwardBackward", "SlerpSmooth", "expand_durations", "forward_backward", "gaussian_log_prob", "quadratic_features", "quadratic_weights", "sample_paths", "slerp_smooth", "viterbi"]
+__all__ = ["DEFAULT_SMOOTHING", "ForwardBackward", "SlerpSmooth", "deltas", "expand_durations", "forward_backward", "gaussian_log_prob", "mlpg", "quadratic_features", "quadratic_weights", "sample_paths", "slerp_smooth", "viterbi"]
 
 #: Default slerp time constant (s) of synthesized motion. The zero-phase filter passes a
 #: fraction ``1 / (1 + (2 pi f tau)^2)`` of the amplitude at ``f`` Hz; the paper's gestures
@@ -509,6 +510,79 @@ def expand_durations(prior: torch.Tensor, transition: torch.Tensor,
     new_T[:, last[fix], first[fix]] = 0.0
     new_T[:, last[fix], last[fix]] = new_stay[:, fix]
     return new_prior, new_T, states
+
+
+def deltas(x: torch.Tensor) -> torch.Tensor:
+    """``(T, D)`` → ``(T, D)`` central-difference deltas ``(x[t+1] - x[t-1]) / 2``, the border
+    frames replicated (``x[-1] = x[0]``, ``x[T] = x[T-1]``): the dynamic features of
+    :func:`mlpg` (and of ``ConstrainedDBN(deltas=True)``).
+
+    >>> deltas(torch.tensor([[0.0], [1.0], [4.0]])).flatten().tolist()
+    [0.5, 2.0, 1.5]
+    """
+    if x.ndim != 2:
+        raise ValueError(f"deltas needs (T, D), got shape {tuple(x.shape)}")
+    padded = torch.cat([x[:1], x, x[-1:]])
+    return (padded[2:] - padded[:-2]) / 2
+
+
+def mlpg(mean: torch.Tensor, var: torch.Tensor, delta_mean: torch.Tensor, delta_var: torch.Tensor) -> torch.Tensor:
+    """Maximum-likelihood parameter generation (Tokuda et al., ICASSP 2000), per dimension.
+
+    The trajectory ``c (T, D)`` that maximises the Gaussian likelihood of its statics and of its
+    :func:`deltas` under per-frame means and variances, ``sum_t (c_t - m_t)^2 / v_t +
+    (Δc_t - δ_t)^2 / w_t``: the normal equations ``(P + Wᵀ Q W) c = P m + Wᵀ Q δ`` (``P``, ``Q``
+    the precisions, ``W`` the delta operator) are pentadiagonal and solved by a banded Cholesky
+    factorisation (scipy, float64), O(T) per dimension. With piecewise-constant state means (a
+    decoded state path) the statics alone would jump at every state change; the deltas make the
+    trajectory move as the states' velocities say, as in HMM speech synthesis.
+
+    Args:
+        mean, var: ``(T, D)`` static means and variances (``var > 0``).
+        delta_mean, delta_var: ``(T, D)`` delta means and variances (``delta_var > 0``; ``inf``
+            drops a frame's delta term).
+
+    Returns:
+        ``(T, D)`` float64.
+
+    >>> t = torch.arange(40.0).unsqueeze(1)
+    >>> target = torch.sin(t / 4).double()
+    >>> step = torch.where(target > 0, 1.0, -1.0)  # statics: a square wave, loosely held
+    >>> c = mlpg(step, torch.full_like(step, 100.0), deltas(target), torch.full_like(step, 1e-6))
+    >>> bool((c - c.mean() - (target - target.mean())).abs().max() < 1e-3)  # the deltas shape it
+    True
+    """
+    from scipy.linalg import solveh_banded
+
+    shape = tuple(mean.shape)
+    if mean.ndim != 2 or any(tuple(a.shape) != shape for a in (var, delta_mean, delta_var)):
+        raise ValueError("mlpg needs mean, var, delta_mean and delta_var of one shape (T, D), got "
+                         + ", ".join(str(tuple(a.shape)) for a in (mean, var, delta_mean, delta_var)))
+    if not (bool((var > 0).all()) and bool((delta_var > 0).all())):
+        raise ValueError("mlpg needs variances > 0")
+    T, D = shape
+    m, p = mean.double().cpu().numpy(), 1.0 / var.double().cpu().numpy()
+    d, q = delta_mean.double().cpu().numpy(), 1.0 / delta_var.double().cpu().numpy()
+    # row t of W: lower[t] c[t-1] + diag[t] c[t] + upper[t] c[t+1] (borders replicated)
+    lower, diag, upper = np.full(T, -0.5), np.zeros(T), np.full(T, 0.5)
+    lower[0] = upper[-1] = 0.0
+    diag[0], diag[-1] = -0.5, 0.5
+    if T == 1:
+        diag[0] = 0.0
+    out = np.empty((T, D))
+    for k in range(D):
+        qk, qd = q[:, k], q[:, k] * d[:, k]
+        band = np.zeros((3, T))  # upper form: band[2] diagonal, band[1, 1:] first, band[0, 2:] second superdiagonal
+        band[2] = p[:, k] + qk * diag ** 2
+        band[2, 1:] += qk[:-1] * upper[:-1] ** 2
+        band[2, :-1] += qk[1:] * lower[1:] ** 2
+        band[1, 1:] = qk[:-1] * diag[:-1] * upper[:-1] + qk[1:] * lower[1:] * diag[1:]
+        band[0, 2:] = qk[1:-1] * lower[1:-1] * upper[1:-1]
+        rhs = p[:, k] * m[:, k] + qd * diag
+        rhs[1:] += qd[:-1] * upper[:-1]
+        rhs[:-1] += qd[1:] * lower[1:]
+        out[:, k] = solveh_banded(band, rhs) if T > 1 else rhs / band[2]
+    return torch.from_numpy(out)
 
 
 def _closest_euler(angles: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:

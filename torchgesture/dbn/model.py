@@ -25,8 +25,10 @@ from ..io.checkpoint import load_checkpoint, save_checkpoint
 from ..features import ZNorm
 from .inference import (
     DEFAULT_SMOOTHING,
+    deltas as _deltas,
     expand_durations,
     forward_backward,
+    mlpg,
     quadratic_features,
     quadratic_weights,
     sample_paths,
@@ -179,6 +181,13 @@ class ConstrainedDBN:
             spans may pull together; measured in ``docs/dbn.md``: over 8 corpus seeds a little
             better for exclusive states (``inf``), worse for chains. ``history_`` then holds the
             log-likelihood plus the log prior (up to a constant), which EM does not decrease.
+        deltas: model the motion with its :func:`~torchgesture.dbn.deltas` (velocities): the motion
+            emission becomes ``2 Dm``-dimensional (``fit`` and ``log_likelihood`` still take the
+            ``(T, Dm)`` motion and append the deltas themselves), and :meth:`synthesize`
+            generates the trajectory by :func:`~torchgesture.dbn.mlpg` from the decoded states'
+            static and delta means, as HMM speech synthesis does, instead of holding each
+            state's mean. Measured in ``docs/dbn.md``: it keeps the unconstrained motion from
+            jumping between state means (which the detectors took for gestures).
         batch_frames: padded frames per forward–backward batch (memory ~ ``6 * 8 * S`` bytes each).
         device: where the EM runs (``None``: CPU); parameters are kept on the CPU in float64.
         verbose: show a tqdm progress bar.
@@ -191,7 +200,8 @@ class ConstrainedDBN:
     Learned attributes: ``prior_`` ``(G, S)``, ``transition_`` ``(G, S, S)`` (``[g, i, j]`` =
     ``P(H_t = j | H_{t-1} = i, G_t = g)``), ``speech_mean_`` ``(S, Ds)``, ``speech_cov_``
     ``(S, Ds, Ds)``, ``motion_mean_`` ``(S, Dm)``, ``motion_cov_`` ``(S, Dm, Dm)``,
-    ``mean_posture_`` ``(Dm,)`` (the training motion mean), ``motion_mean_prior_`` ``(S, Dm)`` (the
+    ``mean_posture_`` ``(Dm,)`` (the training motion mean; with ``deltas`` the motion emission and
+    these three are ``2 Dm``-dimensional, statics then deltas), ``motion_mean_prior_`` ``(S, Dm)`` (the
     initial motion means, the centres of ``mean_prior``), ``history_`` (log-likelihood of every
     iteration, before its M-step), ``n_iter_``, ``converged_``.
 
@@ -207,7 +217,7 @@ class ConstrainedDBN:
     def __init__(self, n_states: int = 16, n_constraints: int = 3, covariance: str = "full", seed: int = 0, *,
                  max_iter: int = 100, tol: float = 1e-4, reg_covar: float = 1e-6,
                  exclusive_states: dict | None = None, left_to_right: bool = False, segmentation: str = "phase",
-                 mean_prior: float = 0.0,
+                 mean_prior: float = 0.0, deltas: bool = False,
                  batch_frames: int = 1 << 19, device=None,
                  verbose: bool = False, region: str | None = None, constraint_labels: Sequence[str] | None = None,
                  fps: float | None = None, motion_norm: ZNorm | None = None):
@@ -242,6 +252,7 @@ class ConstrainedDBN:
         if mean_prior > 0 and not any(self._chains()):
             raise ValueError("mean_prior needs exclusive_states: it holds the exclusive states' motion means")
         self.mean_prior = mean_prior
+        self.deltas = bool(deltas)
 
     # ----------------------------------------------------------------- structure and input checks
     def _constraint_index(self, value) -> int:
@@ -333,7 +344,7 @@ class ConstrainedDBN:
             raise ValueError("no sequences")
         known = fixed_dims and self.fitted
         ds = self.speech_mean_.shape[1] if known else None
-        dm = self.motion_mean_.shape[1] if known else None
+        dm = self.motion_mean_.shape[1] // (2 if self.deltas else 1) if known else None
         out_s, out_m, out_c = [], [], []
         for i, s in enumerate(speech):
             s = torch.as_tensor(s)
@@ -370,6 +381,8 @@ class ConstrainedDBN:
                     self._constraint_index(int(c[bad][0]))  # raises with the range and labels
             out_s.append(s)
             out_c.append(c)
+        if need_motion and self.deltas:
+            out_m = [torch.cat([m, _deltas(m.double()).to(m.dtype)], 1) for m in out_m]
         return single, out_s, (out_m if need_motion else None), out_c
 
     def _batches(self, speech, motion, constraint) -> list[_Batch]:
@@ -423,7 +436,8 @@ class ConstrainedDBN:
         dist[~allowed[g_all]] = math.inf
         labels = dist.argmin(1)
         if self.left_to_right:
-            phase = self._flat_start(constraint, motion)
+            dm = motion[0].shape[1] // (2 if self.deltas else 1)
+            phase = self._flat_start(constraint, [m[:, :dm] for m in motion])
             labels = torch.where(phase >= 0, phase, labels)
 
         global_cov = torch.cov(X.T, correction=0).reshape(D, D)
@@ -760,8 +774,14 @@ class ConstrainedDBN:
         a path that enters a gesture's chain (``left_to_right``) must traverse it (it did not
         raise the constraint fidelity, ``docs/dbn.md``).
 
-        Silent frames (``speaking`` False) take the average training posture. The result is
-        converted back through ``motion_norm`` (if any) and smoothed by :func:`slerp_smooth`.
+        With ``deltas`` the decoded states give every frame a static and a delta mean and
+        variance (``mmse``: the posterior's precision-weighted means, so that the trajectory
+        maximises the expected log-likelihood) and :func:`~torchgesture.dbn.mlpg` turns them into
+        one smooth trajectory per sequence.
+
+        Silent frames (``speaking`` False) take the average training posture (with ``deltas``,
+        loosely: the states' mean variance, so the trajectory eases in and out of it). The result
+        is converted back through ``motion_norm`` (if any) and smoothed by :func:`slerp_smooth`.
 
         Args:
             speech: ``(T, Ds)`` tensor or a list of them.
@@ -802,7 +822,7 @@ class ConstrainedDBN:
         fps = fps or self.fps
         if smoothing is None:
             smoothing = DEFAULT_SMOOTHING if fps else 0.0
-        dm = self.motion_mean_.shape[1]
+        dm = self.motion_mean_.shape[1] // (2 if self.deltas else 1)  # the static motion
         if smoothing > 0 and (not fps or dm % 3):
             raise ValueError("slerp smoothing needs a frame rate (fps=) and Euler triplets (motion dimension % 3 == 0); "
                              "pass smoothing=0 to disable it")
@@ -814,7 +834,11 @@ class ConstrainedDBN:
                 segs.append((i, a, b))
                 seg_s.append(x[a:b])
                 seg_c.append(c[a:b])
-        outputs = [self.mean_posture_.expand(x.shape[0], dm).clone() for x in s_list]
+        # per frame the motion emission's mean and (with deltas) its variance; silent frames hold
+        # the average posture, loosely (the states' mean variance) so that MLPG eases into it
+        var_all = torch.diagonal(self.motion_cov_, dim1=-2, dim2=-1)
+        outputs = [self.mean_posture_.expand(x.shape[0], -1).clone() for x in s_list]
+        variances = [var_all.mean(0).expand(x.shape[0], -1).clone() for x in s_list] if self.deltas else None
         generator = torch.Generator().manual_seed(self.seed if seed is None else seed)
         if segs:
             params = self._device_params()
@@ -823,21 +847,29 @@ class ConstrainedDBN:
             if bool((min_frames > 1).any()):
                 prior, transition, states = (x.to(self._device) for x in expand_durations(prior, transition, min_frames))
             means = params["motion_mean_"] if states is None else params["motion_mean_"][states]
+            var = var_all.to(means) if states is None else var_all.to(means)[states]
             for batch in self._batches(seg_s, None, seg_c):
                 log_b = self._emission(batch, params, with_motion=False) * speech_weight
                 if states is not None:
                     log_b = log_b[..., states]
                 if method == "mmse":
                     gamma = forward_backward(log_b, batch.constraint, batch.lengths, prior, transition).gamma
-                    motion = gamma @ means
-                elif method == "viterbi":
-                    motion = means[viterbi(log_b, batch.constraint, batch.lengths, prior, transition)[0]]
+                    if self.deltas:  # MLPG of the expected log-likelihood under the state posterior
+                        precision = gamma @ (1.0 / var)
+                        motion, motion_var = (gamma @ (means / var)) / precision, 1.0 / precision
+                    else:
+                        motion = gamma @ means
                 else:
-                    motion = means[sample_paths(log_b, batch.constraint, batch.lengths, prior, transition, generator)]
-                motion = motion.cpu()
+                    path = (viterbi(log_b, batch.constraint, batch.lengths, prior, transition)[0] if method == "viterbi"
+                            else sample_paths(log_b, batch.constraint, batch.lengths, prior, transition, generator))
+                    motion, motion_var = means[path], var[path]
                 for b, j in enumerate(batch.order):
                     i, a, e = segs[j]
-                    outputs[i][a:e] = motion[b, : e - a]
+                    outputs[i][a:e] = motion[b, : e - a].cpu()
+                    if self.deltas:
+                        variances[i][a:e] = motion_var[b, : e - a].cpu()
+        if self.deltas:
+            outputs = [mlpg(m[:, :dm], v[:, :dm], m[:, dm:], v[:, dm:]) for m, v in zip(outputs, variances)]
         result = []
         for out in outputs:
             if self.motion_norm is not None:
@@ -864,7 +896,7 @@ class ConstrainedDBN:
         return {"n_states": self.n_states, "n_constraints": self.n_constraints, "covariance": self.covariance,
                 "seed": self.seed, "max_iter": self.max_iter, "tol": self.tol, "reg_covar": self.reg_covar,
                 "exclusive_states": dict(self.exclusive_states), "left_to_right": self.left_to_right,
-                "segmentation": self.segmentation, "mean_prior": self.mean_prior, "batch_frames": self.batch_frames, "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
+                "segmentation": self.segmentation, "mean_prior": self.mean_prior, "deltas": self.deltas, "batch_frames": self.batch_frames, "region": self.region, "constraint_labels": self.constraint_labels, "fps": self.fps}
 
     def save(self, path: str | os.PathLike) -> None:
         """Write parameters and metadata to a torch file (atomically: temp file, then ``os.replace``)."""

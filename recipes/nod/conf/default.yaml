@@ -30,7 +30,11 @@ threshold_folds: 3
 
 # stage 6: the gesture-constrained DBN of the region
 dbn_gestures: [shake, nod]    # detections it trains on (the sibling recipes' when run on this corpus)
-dbn_states: 16
+dbn_states: 16                # in all, shared and exclusive
+dbn_exclusive: 6              # states reserved for each gesture (0: all shared, the paper's), with
+dbn_mean_prior: inf           # their motion means held at their k-means centres, and the motion
+dbn_deltas: true              # with its velocities, synthesized by MLPG: the head DBN that met the
+                              # most constraint-fidelity goals (docs/dbn.md)
 dbn_iterations: 100           # EM iterations at most
 dbn_covariance: full
 dbn_seed: 0

@@ -4,6 +4,7 @@ corpus_minutes: 3
 corpus_session_minutes: 0.6    # 5 sessions: 2 examples, 2 tune, 1 search
 corpus_examples_per_gesture: 4
 dbn_states: 4
+dbn_exclusive: 1              # of the 4 states, per gesture (the rest shared)
 dbn_iterations: 3
 synth_seconds: 3
 synth_baseline: false
