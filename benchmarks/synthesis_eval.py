@@ -704,8 +704,6 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
     fps = models["head"]["data"].fps
     speech_min = sum(s.minutes(fps) for s in res["speech"])
     head, hands = models["head"], models["hands"]
-    met = {g: ratio(res["beat2"], "DBN (Viterbi)", g) >= GOALS[g] for g in GOALS}
-    met_fidelity = goals_met(res["beat2"], "DBN (exclusive, deltas)")
     out = [
         "## Speech-driven synthesis: constraint fidelity and plausibility (DBN vs GRU)", "",
         f"`python benchmarks/synthesis_eval.py` ({datetime.date.today().isoformat()}, {platform.machine()}, "
@@ -776,8 +774,9 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
                 "*Speed*: mean over channels of the mean (and the standard deviation) of the angular speed "
                 "`|Δθ|·fps`. `retrieved`: the constraint from the detections in the held-out sessions.", "",
                 plausibility_table(res["plausibility"]), ""]
-    for name, goals in (("the DBN (default synthesis: Viterbi, 0.03 s smoothing)", met),
-                        ("DBN (exclusive, deltas)", met_fidelity)):
+    for name, gen in (("the DBN (default synthesis: Viterbi, 0.03 s smoothing)", "DBN (Viterbi)"),
+                      ("DBN (exclusive, deltas)", "DBN (exclusive, deltas)")):
+        goals = goals_met(res["beat2"], gen)
         out.append(f"Goals met by {name}: {', '.join(g for g, ok in goals.items() if ok) or 'none'}; not met: "
                    f"{', '.join(g for g, ok in goals.items() if not ok) or 'none'}.")
     return "\n".join(out)
