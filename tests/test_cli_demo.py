@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 
 from torchgesture.cli.__main__ import main
+from torchgesture.dbn import ConstrainedDBN
 
 
 def test_demo_leaves_results_a_person_can_open(tmp_path):
@@ -22,3 +23,6 @@ def test_demo_leaves_results_a_person_can_open(tmp_path):
     assert any((out / "detections" / "elan").glob("*.eaf"))
     for name in ("head_nod", "head_none", "hands_regress"):
         assert (out / "synth" / f"{name}.npz").exists()
+    head, hands = (ConstrainedDBN.load(out / f"dbn_{r}.pt") for r in ("head", "hands"))
+    assert head.deltas and head.exclusive_states == {"nod": 6, "shake": 6}  # the recipes' DBN structure
+    assert not hands.deltas and set(hands.exclusive_states.values()) == {4}

@@ -19,6 +19,10 @@ HELP = "run the end-to-end job on the synthetic corpus (make-corpus → retrieve
 
 #: The paper's gestures by region, in the order the demo retrieves them.
 GESTURES = {"head": ("shake", "nod"), "hands": ("so_what", "to_fro", "regress")}
+#: ``train-dbn`` structure per region: the DBN that met the most constraint-fidelity goals, as the
+#: recipes use it (docs/dbn.md): 16 states, some reserved per gesture with held means; deltas for the head.
+DBN_STRUCTURE = {"head": ("--exclusive", 6, "--mean-prior", "inf", "--deltas"),
+                 "hands": ("--exclusive", 4, "--mean-prior", "inf")}
 
 
 def add_arguments(parser) -> None:
@@ -94,7 +98,7 @@ def run(args) -> int:
     for region, gestures in GESTURES.items():
         models[region] = out / f"dbn_{region}.pt"
         call("train-dbn", corpus, "--detections", *[detections[g] for g in gestures], "--region", region,
-             "--out", models[region], "--max-iter", args.dbn_iter, "--quiet")
+             *DBN_STRUCTURE[region], "--out", models[region], "--max-iter", args.dbn_iter, "--quiet")
 
     _step("5/6 synthesis from held-out speech")
     held_out = sorted(splits.get("search", []) or splits.get("tune", []))[0]
