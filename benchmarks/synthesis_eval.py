@@ -758,12 +758,10 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
                 f"ratio for seed {' / '.join(map(str, seeds))}, then how many seeds meet the goal; ∞: the unconstrained "
                 "motion had no detection, -: no detection either way. *exclusive a / b + c / d shared*: a states "
                 "reserved for each head gesture and b for each hand gesture, c head and d hand states shared (one number: "
-                "both regions); *chain*: the exclusive states of each gesture a left-to-right chain (`left_to_right=True`), "
-                "initialised by equal arcs of the oscillation phase (or of time, *time segmentation*); *min duration f*: "
-                "`synthesize(min_duration=f)`; *speech weight w*: `synthesize(speech_weight=w)`; *mean prior ∞*: the "
-                "exclusive states' motion means held at their initial means (k-means or the chain's phases) while EM "
+                "both regions); *mean prior ∞*: the exclusive states' motion means held at their k-means centres while EM "
                 "updates the rest (`ConstrainedDBN(mean_prior=math.inf)`); *deltas*: the motion modelled with its "
-                "velocities and synthesized by MLPG (`ConstrainedDBN(deltas=True)`).", "",
+                "velocities and synthesized by MLPG (`ConstrainedDBN(deltas=True)`). Chains, minimum durations and "
+                "speech weights, measured before deltas existed, are in docs/dbn.md.", "",
                 seed_table(res["seed_rows"]), ""]
     if figs:
         out += [f"![detections per minute]({figs[0]})", "", f"![trajectories]({figs[1]})", ""]
