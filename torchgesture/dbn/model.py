@@ -862,7 +862,8 @@ class ConstrainedDBN:
                 else:
                     path = (viterbi(log_b, batch.constraint, batch.lengths, prior, transition)[0] if method == "viterbi"
                             else sample_paths(log_b, batch.constraint, batch.lengths, prior, transition, generator))
-                    motion, motion_var = means[path], var[path]
+                    motion = means[path]
+                    motion_var = var[path] if self.deltas else None
                 for b, j in enumerate(batch.order):
                     i, a, e = segs[j]
                     outputs[i][a:e] = motion[b, : e - a].cpu()
