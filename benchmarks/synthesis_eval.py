@@ -4,9 +4,10 @@ Issue #4 (measure the DBN) and issue #7 (compare it with the Lightning GRU), on 
 
 1. **Corpus**: ``make_corpus(minutes, seed)`` (default 12 minutes, seed 0: 8 sessions, about
    10 minutes of training speech, trains in minutes on 2 cores).
-2. **Retrieval** of the five gestures with ``GestureRetriever.default()`` from the corpus's
-   examples, the threshold cross-validated on the ``tune`` sessions (as ``torchgesture retrieve
-   --tune`` and the recipes do), searched over every session.
+2. **Retrieval** of the five gestures with ``GestureRetriever.default()`` (the head's with the
+   angles' velocities appended as features, :data:`VELOCITY`) from the corpus's examples, the
+   threshold cross-validated on the ``tune`` sessions (as ``torchgesture retrieve --tune`` and
+   the recipes do), searched over every session.
 3. **Training** on the retrieved gestures (the paper's protocol: every detection, right or wrong,
    sets the constraint of the frames it covers, the highest score where they overlap; only
    speaking frames) of every session except the held-out ones (the last ``--holdout`` ``search``
@@ -24,8 +25,8 @@ Issue #4 (measure the DBN) and issue #7 (compare it with the Lightning GRU), on 
    speech) is a real-speech reference for the speed statistics (and, for the record, its CCA).
 
 Generators: ``DBN (Viterbi)`` (the default synthesis) and ``DBN (MMSE)`` are one trained DBN
-with the two synthesis methods; ``DBN (exclusive, deltas)`` is the DBN of :data:`FIDELITY`
-(exclusive states with held means, deltas, MLPG); ``GRU`` is :class:`~torchgesture.models.GRUGenerator`; all with
+with the two synthesis methods; ``DBN (exclusive)`` is the DBN of :data:`FIDELITY`
+(exclusive states with held means); ``GRU`` is :class:`~torchgesture.models.GRUGenerator`; all with
 the default slerp smoothing (0.03 s). An ablation of the DBN (shared vs exclusive states;
 Viterbi, MMSE or a posterior sample; smoothing 0.1 vs 0.03 s; speech stream weight 1 or 0.3)
 runs the same fidelity test on the BEAT2 speech. A *ceiling* runs the detectors over the planted
@@ -70,12 +71,17 @@ GESTURES = {"head": ("nod", "shake"), "hands": ("so_what", "to_fro", "regress")}
 GOALS = {"nod": 3.0, "shake": 3.0, "so_what": 2.0, "to_fro": 2.0, "regress": 2.0}
 #: BEAT2 takes whose speech drives the fidelity test; the first has recorded motion too.
 BEAT2_TAKES = ("2_scott_0_1_1", "2_scott_0_2_2", "2_scott_0_3_3", "2_scott_0_4_4", "2_scott_0_5_5")
-GENERATORS = ("DBN (Viterbi)", "DBN (MMSE)", "DBN (exclusive, deltas)", "GRU")
-#: The DBN options of ``DBN (exclusive, deltas)``, the variant that met the most goals over the
-#: corpus seeds (docs/dbn.md): per region 16 states, 6 (head) or 4 (hands) reserved for each
-#: gesture with their motion means held at their k-means centres, 4 shared; motion with deltas,
-#: synthesized by MLPG.
-FIDELITY = {"exclusive": {"head": 6, "hands": 4}, "shared": 4, "mean_prior": math.inf, "deltas": True}
+#: The generator of the DBN of :data:`FIDELITY`.
+FIDELITY_DBN = "DBN (exclusive)"
+GENERATORS = ("DBN (Viterbi)", "DBN (MMSE)", FIDELITY_DBN, "GRU")
+#: The DBN options of :data:`FIDELITY_DBN`, the variant that met the most goals over the corpus
+#: seeds 0-7 (docs/dbn.md): per region 16 states, 6 (head) or 4 (hands) reserved for each gesture
+#: with their motion means held at their k-means centres, 4 shared.
+FIDELITY = {"exclusive": {"head": 6, "hands": 4}, "shared": 4, "mean_prior": math.inf}
+#: Detector features per region: the head's gestures are velocity bursts on a drifting posture,
+#: which the angles with their velocities find far more precisely (docs/dbn.md, "Cleaner head
+#: labels"); the hands' detectors see the angles, as the paper's.
+VELOCITY = {"head": True, "hands": False}
 #: DBN variants of the ablation: (exclusive states per gesture, method, smoothing in s, speech
 #: stream weight); the last two down-weight the speech (``synthesize(speech_weight=)``).
 ABLATION = (tuple((e, m, tau, 1.0) for e in (0, 4) for m in ("viterbi", "mmse", "sample") for tau in (0.1, 0.03))
@@ -90,9 +96,8 @@ SPLIT = {"exclusive": {"head": 6, "hands": 4}, "shared": {"head": 4, "hands": 16
 VARIANTS = (
     ("16 shared (default)", {"shared": 16}, {}),
     ("exclusive 6 / 4 + 4 / 16 shared, mean prior ∞", SPLIT | {"mean_prior": math.inf}, {}),
-    ("exclusive 6 / 4 + 4 shared, mean prior ∞", FIDELITY | {"deltas": False}, {}),
-    ("exclusive 6 / 4 + 4 shared, mean prior ∞, deltas", FIDELITY, {}),
-    ("16 shared, deltas", {"shared": 16, "deltas": True}, {}),
+    ("exclusive 6 / 4 + 4 shared, mean prior ∞", FIDELITY, {}),
+    ("exclusive 6 / 4 + 4 shared, mean prior ∞, deltas", FIDELITY | {"deltas": True}, {}),
 )
 
 
@@ -110,7 +115,7 @@ class Config:
     dbn_iter: int = 100
     gru_epochs: int = 100
     seconds: float = 0.0          # crop each driving recording to this many seconds (0: whole)
-    velocity_head: bool = False   # head detectors on angles + frame velocities (label-quality check)
+    angles_head: bool = False     # head detectors on the angles alone (the comparison of docs/dbn.md)
     seeds: tuple[int, ...] = ()   # corpus seeds of the VARIANTS comparison (empty: none)
     progress: bool = True
 
@@ -151,11 +156,11 @@ def splits(corpus: Path) -> tuple[dict[str, str], list[str], list[str]]:
     return split, sorted(split), sorted(n for n, s in split.items() if s == "search")
 
 
-def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> dict[str, tuple[object, list[Span]]]:
+def retrieve_all(corpus: Path, progress: bool, angles_head: bool = False) -> dict[str, tuple[object, list[Span]]]:
     """``{gesture: (fitted GestureRetriever, detections over every session)}``, threshold by
-    3-fold CV on the tune sessions. ``velocity_head``: the head detectors see the angles with their
-    frame velocities appended (``GestureRetriever(velocity=True)``, the ``+velocity`` variant of ``benchmarks/retrieval_peers.py``,
-    far more precise on the synthetic head), to check how much the labels' quality matters."""
+    3-fold CV on the tune sessions; the features of :data:`VELOCITY` (``GestureRetriever(velocity=True)``
+    for the head, the ``+velocity`` variant of ``benchmarks/retrieval_peers.py``). ``angles_head``:
+    the head detectors see the angles alone, to measure how much the labels' quality matters."""
     from torchgesture.evaluate import precision_recall_f
     from torchgesture.io.annotations import read_csv
     from torchgesture.retrieval import GestureRetriever
@@ -167,7 +172,7 @@ def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> d
     for region, gestures in GESTURES.items():
         for g in gestures:
             t0 = time.perf_counter()
-            r = GestureRetriever.default(velocity=velocity_head and region == "head")
+            r = GestureRetriever.default(velocity=VELOCITY[region] and not (angles_head and region == "head"))
             r.fit(corpus, corpus / "examples.csv", g, region)
             r.fit_threshold([s for s in truth if s.session in tune], sessions=tune)
             found = r.retrieve(progress=progress)
@@ -180,7 +185,7 @@ def retrieve_all(corpus: Path, progress: bool, velocity_head: bool = False) -> d
 
 # --------------------------------------------------------------------------------- training
 def train(corpus: Path, detections: dict, train_sessions: list[str], cfg: Config) -> dict:
-    """``{region: {"data": TrainingSequences, "DBN": ConstrainedDBN, "DBN (exclusive, deltas)":
+    """``{region: {"data": TrainingSequences, "DBN": ConstrainedDBN, "DBN (exclusive)":
     ConstrainedDBN (:data:`FIDELITY`), "GRU": GRUGenerator}}``."""
     from torchgesture.dbn import ConstrainedDBN
     from torchgesture.features import ZNorm
@@ -211,14 +216,14 @@ def train(corpus: Path, detections: dict, train_sessions: list[str], cfg: Config
         gru.fit(speech, motion, constraint)
         t_gru = time.perf_counter() - t0
         log(f"{region}: DBN {dbn.n_iter_} EM iterations in {t_dbn:.0f} s; GRU {gru.n_epochs_} epochs in {t_gru:.0f} s")
-        out[region] = {"data": data, "DBN": dbn, "DBN (exclusive, deltas)": fidelity_dbn, "GRU": gru, "frames": frames, "constraint_frames": counts,
+        out[region] = {"data": data, "DBN": dbn, FIDELITY_DBN: fidelity_dbn, "GRU": gru, "frames": frames, "constraint_frames": counts,
                        "seconds": {"DBN": t_dbn, "GRU": t_gru}, "dbn_iter": dbn.n_iter_, "gru_epochs": gru.n_epochs_}
     return out
 
 
 def synthesizer(models: dict, name: str):
     """``f(speech, constraint, speaking) -> motion`` of one generator of a region."""
-    if name in ("GRU", "DBN (exclusive, deltas)"):
+    if name in ("GRU", FIDELITY_DBN):
         return lambda s, c, sp: models[name].synthesize(s, c, speaking=sp)
     method = "viterbi" if "Viterbi" in name else "mmse"
     return lambda s, c, sp: models["DBN"].synthesize(s, c, speaking=sp, method=method)
@@ -302,7 +307,7 @@ def fidelity(models: dict, detections: dict, speech: list[Speech], work: Path, t
                              "count": len(apply_threshold(cands, r.decision_threshold)),
                              "count_strict": len(apply_threshold(cands, max(r.decision_threshold, r.default_threshold_))),
                              "minutes": minutes[c]})
-        if tag == "beat2" and gen in ("DBN (Viterbi)", "DBN (exclusive, deltas)", "GRU"):
+        if tag == "beat2" and gen in ("DBN (Viterbi)", FIDELITY_DBN, "GRU"):
             m.setdefault("clips", {})[gen] = {k: v for k, v in clips.items() if k.endswith(speech[0].name)}
     return rows
 
@@ -378,7 +383,7 @@ def seed_comparison(res: dict, cfg: Config, work: Path, variants=VARIANTS) -> di
             _, sessions, search = splits(corpus)
             heldout = search[-cfg.holdout:] if cfg.holdout else []
             train_sessions = [n for n in sessions if n not in heldout]
-            detections = retrieve_all(corpus, cfg.progress, cfg.velocity_head)
+            detections = retrieve_all(corpus, cfg.progress, cfg.angles_head)
         out[seed] = variant_rows(corpus, detections, train_sessions, res["speech"], dataclasses.replace(cfg, seed=seed),
                                  work, variants)
         log(f"seed {seed}: {len(variants)} variants ({time.perf_counter() - t0:.0f} s)")
@@ -611,7 +616,7 @@ def figures(rows: list[dict], models: dict, speech: Speech, fidelity_png: Path, 
     fps = models["head"]["data"].fps
     n = min(speech.features.shape[0], round(20 * fps))
     t = torch.arange(n) / fps
-    gens = ["DBN (Viterbi)", "DBN (exclusive, deltas)", "GRU"]
+    gens = ["DBN (Viterbi)", FIDELITY_DBN, "GRU"]
     fig, axes = plt.subplots(len(gens), 2, figsize=(11, 2.6 * len(gens)), sharex=True)
     for row, gen in zip(axes, gens):
         clips = models["head"]["clips"][gen]
@@ -644,7 +649,7 @@ def run(cfg: Config, work: Path, data_dir: Path, wavs: list[Path] | None = None,
         f"({time.perf_counter() - t0:.0f} s)")
 
     t0 = stage("2/6 retrieval of the five gestures (threshold by 3-fold CV on the tune sessions)")
-    detections = retrieve_all(corpus, cfg.progress, cfg.velocity_head)
+    detections = retrieve_all(corpus, cfg.progress, cfg.angles_head)
     log(f"({time.perf_counter() - t0:.0f} s)")
 
     t0 = stage("3/6 training the DBN and the GRU (head, hands) on the retrieved gestures")
@@ -704,12 +709,14 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
     fps = models["head"]["data"].fps
     speech_min = sum(s.minutes(fps) for s in res["speech"])
     head, hands = models["head"], models["hands"]
+    features = "on the angles" if cfg.angles_head else "the head's with the angles' velocities appended"
     out = [
         "## Speech-driven synthesis: constraint fidelity and plausibility (DBN vs GRU)", "",
         f"`python benchmarks/synthesis_eval.py` ({datetime.date.today().isoformat()}, {platform.machine()}, "
         f"{os.cpu_count()} cores shared with other jobs: timings are inflated; total {res['seconds'] / 60:.1f} min). "
         f"Synthetic corpus {cfg.minutes:g} min, seed {cfg.seed} ({len(res['sessions'])} sessions); the five gestures "
-        f"retrieved with `GestureRetriever.default()` (threshold by 3-fold CV on the tune sessions) over every "
+        f"retrieved with `GestureRetriever.default()` ({features}; "
+        f"threshold by 3-fold CV on the tune sessions) over every "
         f"session: " + ", ".join(f"{g} {n}" for g, n in res["detections"].items()) + " detections. "
         f"Generators trained on the retrieved gestures (right or wrong) of {len(res['train'])} sessions "
         f"(speaking frames: head {head['frames']}, hands {hands['frames']} at {fps:g} fps); held out "
@@ -773,7 +780,7 @@ def markdown(res: dict, figs: tuple[str, str] | None) -> str:
                 "`|Δθ|·fps`. `retrieved`: the constraint from the detections in the held-out sessions.", "",
                 plausibility_table(res["plausibility"]), ""]
     for name, gen in (("the DBN (default synthesis: Viterbi, 0.03 s smoothing)", "DBN (Viterbi)"),
-                      ("DBN (exclusive, deltas)", "DBN (exclusive, deltas)")):
+                      (FIDELITY_DBN, FIDELITY_DBN)):
         goals = goals_met(res["beat2"], gen)
         out.append(f"Goals met by {name}: {', '.join(g for g, ok in goals.items() if ok) or 'none'}; not met: "
                    f"{', '.join(g for g, ok in goals.items() if not ok) or 'none'}.")
@@ -795,13 +802,13 @@ def main(argv=None) -> dict:
     p.add_argument("--wavs", type=Path, nargs="+", default=None, help="driving speech (default: the five BEAT2 WAVs)")
     p.add_argument("--no-write", action="store_true", help="do not write docs/results.md and its figures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--velocity-head", action="store_true",
-                   help="head detectors on angles + frame velocities: the label-quality check of docs/dbn.md "
-                        "(prints only, writes no docs)")
+    p.add_argument("--angles-head", action="store_true",
+                   help="head detectors on the angles alone (the paper's features): the label-quality check of "
+                        "docs/dbn.md (prints only, writes no docs)")
     args = p.parse_args(argv)
     seeds = ("" if args.quick else "0,1,2,3,4,5,6,7") if args.seeds is None else args.seeds
     cfg = (Config.quick if args.quick else Config)(seed=args.seed, progress=not args.quiet,
-                                                    velocity_head=args.velocity_head,
+                                                    angles_head=args.angles_head,
                                                     seeds=tuple(int(x) for x in seeds.split(",") if x.strip()),
                                                     **({"minutes": args.minutes} if args.minutes else {}))
     torch.manual_seed(args.seed)
@@ -813,7 +820,7 @@ def main(argv=None) -> dict:
             f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}; torch {torch.__version__}; work {work}")
         res = run(cfg, work, data_dir, args.wavs, args.corpus)
         t0 = stage("6/6 report")
-        to_docs = not (args.quick or args.no_write or args.velocity_head)
+        to_docs = not (args.quick or args.no_write or args.angles_head)
         if to_docs:
             sys.path.insert(0, str(ROOT / "benchmarks"))
             from _results import figure_path, write_section

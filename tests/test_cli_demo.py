@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 from torchgesture.cli.__main__ import main
 from torchgesture.dbn import ConstrainedDBN
@@ -21,8 +22,10 @@ def test_demo_leaves_results_a_person_can_open(tmp_path):
     for gesture in ("shake", "nod", "so_what", "to_fro", "regress"):
         assert (out / "detections" / f"{gesture}.csv").exists()
     assert any((out / "detections" / "elan").glob("*.eaf"))
+    features = {g: json.loads((out / "detections" / f"{g}.json").read_text())["velocity"] for g in ("nod", "so_what")}
+    assert features == {"nod": True, "so_what": False}  # the head's detectors see the angles' velocities too
     for name in ("head_nod", "head_none", "hands_regress"):
         assert (out / "synth" / f"{name}.npz").exists()
     head, hands = (ConstrainedDBN.load(out / f"dbn_{r}.pt") for r in ("head", "hands"))
-    assert head.deltas and head.exclusive_states == {"nod": 6, "shake": 6}  # the recipes' DBN structure
+    assert not head.deltas and head.exclusive_states == {"nod": 6, "shake": 6}  # the recipes' DBN structure
     assert not hands.deltas and set(hands.exclusive_states.values()) == {4}

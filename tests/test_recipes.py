@@ -166,6 +166,7 @@ def _check_retrieval(exp: Path, gestures: list[str], region: str) -> None:
         assert pf["gesture"] == g and pf["selected"] and 0.0 <= pf["fused_loo_accuracy"] <= 1.0
         th = json.loads((exp / f"threshold_{g}.json").read_text())
         assert th["policy"] == "cv" and len(th["folds"]) == 3 and not math.isnan(th["threshold"])
+        assert th["velocity"] == (region == "head")  # retrieval_velocity: the head recipes' detectors see velocities
         det = read_csv(exp / f"detections_{g}.csv")
         assert {d.label for d in det} <= {g}
         assert all(d.score is not None and d.score >= th["threshold"] for d in det)
@@ -208,7 +209,8 @@ def _check_learned_retrieval(exp: Path, gestures: list[str], region: str) -> Non
         assert all(math.isfinite(x) for x in result["loss_first"] + result["loss_last"])
         for k in range(2):
             encoder = FrameEncoder.load(exp / "learned_retrieval" / f"{g}_encoder_{k}.pt")
-            assert encoder.in_dim == (3 if region == "head" else 12) and encoder.dim == 4  # tiny: encoder_dim 4
+            # the retriever's features: the head's 3 angles with their velocities, the hands' 12 angles
+            assert encoder.in_dim == (6 if region == "head" else 12) and encoder.dim == 4  # tiny: encoder_dim 4
 
 
 def _check_generator(exp: Path, gesture: str, region: str) -> None:

@@ -108,13 +108,16 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--contrast", choices=("true", "false"), default="false")
     p.add_argument("--warp-weight", type=unit, default=0.0, help="DTAK weight of the warping steps, 0..1")
     p.add_argument("--detrend", type=_detrend, default=None, help="seconds of moving average removed first")
+    p.add_argument("--velocity", choices=("true", "false"), default="false",
+                   help="append the angles' velocities to them as features")
 
 
 def retriever_options(args) -> dict:
     """The ``GestureRetriever.default`` options of the retrieval arguments."""
     return {"sigma": args.sigma, "n_codes": args.codes, "max_gap": args.max_gap, "start_step": args.start_step,
             "n_scales": args.scales, "nu": args.nu, "target_accuracy": args.target_accuracy,
-            "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend}
+            "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend,
+            "velocity": args.velocity == "true"}
 
 
 def retriever(args):
@@ -202,7 +205,7 @@ def step_tune(args) -> None:
 def tune_one(args, gesture: str, path: Path) -> None:
     r = fitted(args, gesture)
     policy = str(args.policy)
-    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_,
+    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity,
            "examples_threshold": r.default_threshold_, "loo_scores": r.loo_scores_.tolist()}
     if policy == "cv":
         tune = sessions_in(args.corpus, "tune")

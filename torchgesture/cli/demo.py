@@ -19,9 +19,12 @@ HELP = "run the end-to-end job on the synthetic corpus (make-corpus → retrieve
 
 #: The paper's gestures by region, in the order the demo retrieves them.
 GESTURES = {"head": ("shake", "nod"), "hands": ("so_what", "to_fro", "regress")}
+#: ``retrieve`` features per region, as the recipes' ``retrieval_velocity``: the nods and shakes are
+#: velocity bursts, found far more precisely with the angles' velocities appended (docs/dbn.md).
+RETRIEVAL_FEATURES = {"head": ("--velocity",), "hands": ()}
 #: ``train-dbn`` structure per region: the DBN that met the most constraint-fidelity goals, as the
-#: recipes use it (docs/dbn.md): 16 states, some reserved per gesture with held means; deltas for the head.
-DBN_STRUCTURE = {"head": ("--exclusive", 6, "--mean-prior", "inf", "--deltas"),
+#: recipes use it (docs/dbn.md): 16 states, some reserved per gesture with held means.
+DBN_STRUCTURE = {"head": ("--exclusive", 6, "--mean-prior", "inf"),
                  "hands": ("--exclusive", 4, "--mean-prior", "inf")}
 
 
@@ -78,7 +81,7 @@ def run(args) -> int:
             call("retrieve", corpus, "--examples", corpus / "examples.csv", "--gesture", gesture,
                  "--region", region, "--tune", tune_csv, "--sessions", ",".join(searched), "--out", det,
                  "--elan", det.parent / "elan", "--anvil", det.parent / "anvil",
-                 "--summary", det.with_suffix(".json"), "--quiet")
+                 "--summary", det.with_suffix(".json"), *RETRIEVAL_FEATURES[region], "--quiet")
             detections[gesture] = det
 
     _step("3/6 evaluation against the planted ground truth")

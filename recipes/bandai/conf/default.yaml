@@ -27,6 +27,7 @@ prefilter_target_accuracy: 0.85
 retrieval_sigma: median           # a number (the paper's 0.1) or a rule: median, zhou, mean, nn
 retrieval_contrast: true          # the targets contrast with each other: bye (right hand) vs wave_right, ...
 retrieval_warp_weight: 0          # DTAK weight of the warping steps: 0 (retrieve's default) .. 1 (Zhou's DTAK)
+retrieval_velocity: false         # append the angles' velocities as features (the head recipes do)
 threshold: cv
 threshold_folds: 3
 

@@ -25,6 +25,8 @@ retrieval_sigma: median       # DTAK kernel width: a number (the paper's 0.1) or
                               # examples (median, zhou, mean, nn); median is retrieve's default
 retrieval_contrast: true      # reject segments closer to another gesture's examples (retrieve's default: on)
 retrieval_warp_weight: 0      # DTAK weight of the warping steps: 0 (retrieve's default) .. 1 (Zhou's DTAK)
+retrieval_velocity: true      # the angles' velocities appended as features: nods and shakes are velocity
+                              # bursts; far more precise on the synthetic head (docs/dbn.md)
 threshold: cv                 # cv (k-fold CV on the tune sessions) | examples | a number
 threshold_folds: 3
 
@@ -32,9 +34,9 @@ threshold_folds: 3
 dbn_gestures: [shake, nod]    # detections it trains on (the sibling recipes' when run on this corpus)
 dbn_states: 16                # in all, shared and exclusive
 dbn_exclusive: 6              # states reserved for each gesture (0: all shared, the paper's), with
-dbn_mean_prior: inf           # their motion means held at their k-means centres, and the motion
-dbn_deltas: true              # with its velocities, synthesized by MLPG: the head DBN that met the
-                              # most constraint-fidelity goals (docs/dbn.md)
+dbn_mean_prior: inf           # their motion means held at their k-means centres: the head DBN that
+                              # met the most constraint-fidelity goals (docs/dbn.md)
+dbn_deltas: false             # true: model the motion with its velocities, synthesize by MLPG
 dbn_iterations: 100           # EM iterations at most
 dbn_covariance: full
 dbn_seed: 0

@@ -25,6 +25,7 @@ retrieval_sigma: median       # DTAK kernel width: a number (the paper's 0.1) or
                               # examples (median, zhou, mean, nn); median is retrieve's default
 retrieval_contrast: true      # reject segments closer to another gesture's examples (retrieve's default: on)
 retrieval_warp_weight: 0      # DTAK weight of the warping steps: 0 (retrieve's default) .. 1 (Zhou's DTAK)
+retrieval_velocity: false     # append the angles' velocities as features (the head recipes do)
 threshold: cv                 # cv (k-fold CV on the tune sessions) | examples | a number
 threshold_folds: 3
 
