@@ -919,3 +919,46 @@ def test_deltas_synthesis_eases_into_silence_and_round_trips(tmp_path):
     back = ConstrainedDBN.load(tmp_path / "dyn.pt")
     assert back.deltas
     torch.testing.assert_close(back.synthesize(speech, 1, speaking=speaking), model.synthesize(speech, 1, speaking=speaking))
+
+
+@pytest.fixture(scope="module")
+def beat2_runs(beat2):
+    """The speaking runs of BEAT2 2_scott_0_1_1 at 30 fps: ``(speech, {region: z-normalised
+    motion}, constraint)`` with constraint values painted on alternate runs."""
+    from torchgesture.features import resample
+    from torchgesture.generators import speaking_runs
+    from torchgesture.io import read_motion
+    from torchgesture.speech import prosody_from_file
+
+    session = read_motion(beat2 / "2_scott_0_1_1.npz")
+    motion = {r: resample(session.region(r), session.fps, 30.0).double() for r in ("head", "hands")}
+    prosody = prosody_from_file(beat2 / "2_scott_0_1_1.wav", 30.0, n_frames=motion["head"].shape[0],
+                                textgrid=beat2 / "2_scott_0_1_1.TextGrid")
+    runs = [(a, b) for a, b in speaking_runs(prosody.speaking) if b - a >= 3]
+    assert len(runs) >= 10
+    motion = {r: ZNorm().fit([m]).transform(m) for r, m in motion.items()}
+    speech = [prosody.features[a:b].double() for a, b in runs]
+    moves = {r: [m[a:b] for a, b in runs] for r, m in motion.items()}
+    constraint = [torch.full((b - a,), k % 3, dtype=torch.long) for k, (a, b) in enumerate(runs)]
+    return speech, moves, constraint
+
+
+@pytest.mark.parametrize("region,structure", [
+    ("head", {}),                                                                  # the paper's DBN
+    ("head", {"exclusive_states": {1: 6, 2: 6}, "mean_prior": math.inf, "deltas": True}),
+    ("hands", {"exclusive_states": {1: 4, 2: 4}, "mean_prior": math.inf}),         # the recipes' hands DBN
+])
+def test_fifty_em_iterations_on_real_speech_and_motion(beat2_runs, region, structure):
+    """The issue's robustness check on real data: BEAT2 prosody and mocap, 50 EM iterations
+    without early stopping: everything stays finite and the log-likelihood never decreases."""
+    speech, moves, constraint = beat2_runs
+    moves = moves[region]
+    model = ConstrainedDBN(n_states=16, n_constraints=3, max_iter=50, tol=-math.inf, **structure)
+    model.fit(speech, moves, constraint)
+    history = np.asarray(model.history_)
+    assert model.n_iter_ == 50 and np.isfinite(history).all()
+    assert (np.diff(history) >= -1e-6 * np.abs(history[1:])).all(), np.diff(history).min()
+    for name in PARAMS:
+        assert torch.isfinite(getattr(model, name)).all(), name
+    out = model.synthesize(speech[:2], [c[:1].expand(s.shape[0]) for c, s in zip(constraint, speech[:2])])
+    assert all(torch.isfinite(o).all() and o.shape == m.shape for o, m in zip(out, moves[:2]))
