@@ -187,7 +187,6 @@ def retrieve_all(corpus: Path, progress: bool, angles_head: bool = False) -> dic
 def train(corpus: Path, detections: dict, train_sessions: list[str], cfg: Config) -> dict:
     """``{region: {"data": TrainingSequences, "DBN": ConstrainedDBN, "DBN (exclusive)":
     ConstrainedDBN (:data:`FIDELITY`), "GRU": GRUGenerator}}``."""
-    from torchgesture.dbn import ConstrainedDBN
     from torchgesture.features import ZNorm
     from torchgesture.generators import training_sequences
     from torchgesture.models import GRUGenerator
@@ -203,13 +202,9 @@ def train(corpus: Path, detections: dict, train_sessions: list[str], cfg: Config
             f"{len(train_sessions)} sessions; constraint frames " + ", ".join(f"{l} {n}" for l, n in zip(data.labels, counts)))
         t0 = time.perf_counter()
         norm = ZNorm().fit(motion)
-        dbn = ConstrainedDBN(n_states=cfg.n_states, n_constraints=len(data.labels), seed=cfg.seed, max_iter=cfg.dbn_iter,
-                             region=region, constraint_labels=data.labels, fps=data.fps, motion_norm=norm,
-                             verbose=cfg.progress)
-        dbn.fit(speech, [norm.transform(m) for m in motion], constraint)
+        dbn = fit_dbn(data, train_sessions, cfg, norm=norm, verbose=cfg.progress)
         t_dbn = time.perf_counter() - t0
-        fidelity_dbn = fit_dbn(data, train_sessions, cfg, norm=norm,
-                               **{k: v[region] if isinstance(v, dict) else v for k, v in FIDELITY.items()})
+        fidelity_dbn = fit_dbn(data, train_sessions, cfg, norm=norm, **region_options(FIDELITY, region))
         t0 = time.perf_counter()
         gru = GRUGenerator(n_constraints=len(data.labels), max_epochs=cfg.gru_epochs, seed=cfg.seed, region=region,
                            constraint_labels=data.labels, fps=data.fps, chunk_frames=round(4 * data.fps))
@@ -328,6 +323,11 @@ def ablation(models: dict, detections: dict, speech: list[Speech], train_session
     return fidelity(models, detections, speech, work, "ablation", cfg.progress, generators)
 
 
+def region_options(options: dict, region: str) -> dict:
+    """Model options with ``{region: value}`` entries resolved for ``region``."""
+    return {k: v[region] if isinstance(v, dict) else v for k, v in options.items()}
+
+
 def fit_dbn(data, train_sessions: list[str], cfg: Config, norm=None, exclusive: int = 0, shared: int | None = None,
             **options):
     """The DBN of one region on the speaking runs of ``train_sessions`` (motion z-normalised by
@@ -361,7 +361,7 @@ def variant_rows(corpus: Path, detections: dict, train_sessions: list[str], spee
         key = repr(sorted(model_options.items()))
         if key not in fitted:
             fitted[key] = {region: fit_dbn(data[region], train_sessions, cfg,
-                                           **{k: v[region] if isinstance(v, dict) else v for k, v in model_options.items()})
+                                           **region_options(model_options, region))
                            for region in GESTURES}
         generators[name] = {region: (lambda s, c, sp, d=fitted[key][region], o=synth_options:
                                      d.synthesize(s, c, speaking=sp, **o)) for region in GESTURES}

@@ -254,6 +254,10 @@ class ConstrainedDBN:
         self.mean_prior = mean_prior
         self.deltas = bool(deltas)
 
+    def _static_dim(self, width: int) -> int:
+        """The static motion dimension of a motion emission ``width`` wide (statics, then deltas)."""
+        return width // 2 if self.deltas else width
+
     # ----------------------------------------------------------------- structure and input checks
     def _constraint_index(self, value) -> int:
         if isinstance(value, str):
@@ -344,7 +348,7 @@ class ConstrainedDBN:
             raise ValueError("no sequences")
         known = fixed_dims and self.fitted
         ds = self.speech_mean_.shape[1] if known else None
-        dm = self.motion_mean_.shape[1] // (2 if self.deltas else 1) if known else None
+        dm = self._static_dim(self.motion_mean_.shape[1]) if known else None
         out_s, out_m, out_c = [], [], []
         for i, s in enumerate(speech):
             s = torch.as_tensor(s)
@@ -436,7 +440,7 @@ class ConstrainedDBN:
         dist[~allowed[g_all]] = math.inf
         labels = dist.argmin(1)
         if self.left_to_right:
-            dm = motion[0].shape[1] // (2 if self.deltas else 1)
+            dm = self._static_dim(motion[0].shape[1])
             phase = self._flat_start(constraint, [m[:, :dm] for m in motion])
             labels = torch.where(phase >= 0, phase, labels)
 
@@ -822,7 +826,7 @@ class ConstrainedDBN:
         fps = fps or self.fps
         if smoothing is None:
             smoothing = DEFAULT_SMOOTHING if fps else 0.0
-        dm = self.motion_mean_.shape[1] // (2 if self.deltas else 1)  # the static motion
+        dm = self._static_dim(self.motion_mean_.shape[1])
         if smoothing > 0 and (not fps or dm % 3):
             raise ValueError("slerp smoothing needs a frame rate (fps=) and Euler triplets (motion dimension % 3 == 0); "
                              "pass smoothing=0 to disable it")
@@ -836,7 +840,7 @@ class ConstrainedDBN:
                 seg_c.append(c[a:b])
         # per frame the motion emission's mean and (with deltas) its variance; silent frames hold
         # the average posture, loosely (the states' mean variance) so that MLPG eases into it
-        var_all = torch.diagonal(self.motion_cov_, dim1=-2, dim2=-1)
+        var_all = torch.diagonal(self.motion_cov_, dim1=-2, dim2=-1) if self.deltas else None
         outputs = [self.mean_posture_.expand(x.shape[0], -1).clone() for x in s_list]
         variances = [var_all.mean(0).expand(x.shape[0], -1).clone() for x in s_list] if self.deltas else None
         generator = torch.Generator().manual_seed(self.seed if seed is None else seed)
@@ -847,7 +851,8 @@ class ConstrainedDBN:
             if bool((min_frames > 1).any()):
                 prior, transition, states = (x.to(self._device) for x in expand_durations(prior, transition, min_frames))
             means = params["motion_mean_"] if states is None else params["motion_mean_"][states]
-            var = var_all.to(means) if states is None else var_all.to(means)[states]
+            if self.deltas:
+                var = var_all.to(means) if states is None else var_all.to(means)[states]
             for batch in self._batches(seg_s, None, seg_c):
                 log_b = self._emission(batch, params, with_motion=False) * speech_weight
                 if states is not None:
