@@ -69,6 +69,12 @@ def test_threshold_sessions_and_sigma(corpus, tmp_path, capsys):
                     "--sessions", "synth_002", "--summary", str(tmp_path / "vel.json")) == 0
     record = json.loads((tmp_path / "vel.json").read_text())
     assert record["velocity"] is True and record["warp_weight"] == 1.0 and "warp weight 1;" in capsys.readouterr().out
+    assert record["dim_weights"] is None
+    assert retrieve(corpus, tmp_path / "w.csv", "--dim-weights", "consistency", "--threshold", "0.5",
+                    "--sessions", "synth_002", "--summary", str(tmp_path / "w.json")) == 0
+    record = json.loads((tmp_path / "w.json").read_text())
+    assert len(record["dim_weights"]) == 3 and sum(record["dim_weights"]) == pytest.approx(3, abs=1e-3)
+    assert "consistency-weighted dimensions" in capsys.readouterr().out
 
 
 def test_learned_encoder(corpus, tmp_path, capsys):

@@ -13,6 +13,7 @@ from torchgesture.dtak import (
     MultiScaleDTAK,
     adaptive_sigma,
     cdist_dtak,
+    consistency_weights,
     dtak,
     gaussian_frame_kernel,
     multiscale_dtak,
@@ -21,16 +22,17 @@ from torchgesture.dtak import (
 BACKENDS = ["torch", "numba"]
 
 
-def ref_dtak(x, y, sigma, warp=1.0) -> float:
+def ref_dtak(x, y, sigma, warp=1.0, weights=None) -> float:
     """dtakFord (unit frame weights, no local constraint), one cell at a time; ``warp`` weighs
-    the vertical and horizontal steps (1: Zhou's)."""
+    the vertical and horizontal steps (1: Zhou's); ``weights`` the dimensions in the kernel."""
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
+    w = np.ones(x.shape[1]) if weights is None else np.asarray(weights, dtype=np.float64)
     lx, ly = len(x), len(y)
     u = np.zeros((lx, ly))
     for i in range(lx):
         for j in range(ly):
-            k = math.exp(-float(((x[i] - y[j]) ** 2).sum()) / (2 * sigma ** 2))
+            k = math.exp(-float((w * (x[i] - y[j]) ** 2).sum()) / (2 * sigma ** 2))
             if i == 0 and j == 0:
                 u[i, j] = 2 * k
             elif i == 0:
@@ -42,8 +44,8 @@ def ref_dtak(x, y, sigma, warp=1.0) -> float:
     return u[-1, -1] / (lx + ly)
 
 
-def ref_cdist(x, xl, y, yl, sigma, warp=1.0) -> np.ndarray:
-    return np.array([[ref_dtak(x[n, :xl[n]], y[m, :yl[m]], sigma, warp) for m in range(len(y))]
+def ref_cdist(x, xl, y, yl, sigma, warp=1.0, weights=None) -> np.ndarray:
+    return np.array([[ref_dtak(x[n, :xl[n]], y[m, :yl[m]], sigma, warp, weights) for m in range(len(y))]
                      for n in range(len(x))])
 
 
@@ -151,6 +153,61 @@ def test_warp_weight_matches_reference(gen, backend, warp):
     stretched = dtak(x[0], x[0].repeat_interleave(2, dim=0), 0.9, backend=backend, warp_weight=warp).item()
     lx = int(xl[0])
     assert stretched == pytest.approx((2 * lx + warp * lx) / (3 * lx), abs=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_dimension_weights_match_reference(gen, backend):
+    """A weighted Gaussian kernel, exp(-sum_d w_d (x_d - y_d)^2 / 2 sigma^2), in all three functions."""
+    x, xl = _batch(gen, 4, 7, 3)
+    y, yl = _batch(gen, 3, 6, 3)
+    w = torch.tensor([0.2, 1.5, 0.0], dtype=torch.float64)
+    got = cdist_dtak(x, y, 0.8, xl, yl, backend=backend, warp_weight=0.5, weights=w)
+    expect = ref_cdist(x.numpy(), xl.numpy(), y.numpy(), yl.numpy(), 0.8, 0.5, w.numpy())
+    np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-6)
+    assert float(dtak(x[0], y[0, :yl[0]], 0.8, backend=backend, warp_weight=0.5, weights=w)) == pytest.approx(
+        expect[0, 0], abs=1e-6)
+    stream = torch.randn(20, 3, generator=gen, dtype=torch.float64)
+    starts, lengths = torch.tensor([0, 5, 9]), torch.tensor([2, 6, 11])
+    ms = multiscale_dtak(stream, starts, lengths, y, yl, 0.8, backend=backend, weights=w)
+    for si, a in enumerate(starts.tolist()):
+        for li, n in enumerate(lengths.tolist()):
+            for e in range(3):
+                assert float(ms[si, li, e]) == pytest.approx(ref_dtak(stream[a:a + n], y[e, :yl[e]], 0.8, 1.0, w), abs=1e-6)
+
+
+def test_zero_weight_ignores_a_dimension_and_ones_change_nothing(gen):
+    x, xl = _batch(gen, 3, 6, 2)
+    y, yl = _batch(gen, 2, 5, 2)
+    plain = cdist_dtak(x, y, 0.7, xl, yl)
+    torch.testing.assert_close(cdist_dtak(x, y, 0.7, xl, yl, weights=torch.ones(2, dtype=torch.float64)), plain)
+    w = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    noisy = x.clone()
+    noisy[..., 1] += 100 * torch.randn(noisy.shape[:2], generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(cdist_dtak(noisy, y, 0.7, xl, yl, weights=w), cdist_dtak(x[..., :1], y[..., :1], 0.7, xl, yl))
+
+
+def test_weights_gradcheck_torch_backend(gen):
+    x = torch.randn(2, 4, 2, generator=gen, dtype=torch.float64)
+    y = torch.randn(2, 3, 2, generator=gen, dtype=torch.float64)
+    w = torch.tensor([0.7, 1.3], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: cdist_dtak(x, y, 0.9, warp_weight=0.5, weights=v), (w,))
+
+
+def test_weighted_modules_and_batch_consistency(gen):
+    """MultiScaleDTAK with weights: the batched call equals one call per example, and its
+    pairwise equals cdist_dtak with the same kernel."""
+    y, yl = _batch(gen, 4, 6, 3)
+    w = torch.tensor([0.5, 2.0, 0.5], dtype=torch.float64)
+    ms = MultiScaleDTAK(0.9, backend="torch", warp_weight=0.0, weights=w)
+    stream = torch.randn(30, 3, generator=gen, dtype=torch.float64)
+    starts, lengths = torch.tensor([0, 7, 13]), torch.tensor([3, 8])
+    batched = ms(stream, starts, lengths, y, yl)
+    single = torch.cat([ms(stream, starts, lengths, y[e:e + 1, :yl[e]]) for e in range(4)], -1)
+    torch.testing.assert_close(batched, single)
+    torch.testing.assert_close(ms.pairwise(y, y, yl, yl), cdist_dtak(y, y, 0.9, yl, yl, warp_weight=0.0, weights=w))
+    assert "weights=[0.50, 2.00, 0.50]" in repr(ms) and "weights" in dict(ms.named_buffers())
+    assert MultiScaleDTAK(0.9).weights is None
+    torch.testing.assert_close(DTAK(0.9, weights=w)(y, y, yl, yl), cdist_dtak(y, y, 0.9, yl, yl, weights=w))
 
 
 def test_warp_weight_numba_matches_torch_float32(gen):
@@ -360,6 +417,13 @@ def test_modules_call_the_functions(gen):
                              torch.zeros(1, 3, 3), None, 1.0), "frame dimensions D"),
     (lambda: multiscale_dtak(torch.zeros(10, 2), torch.tensor([0]), torch.tensor([3]),
                              torch.zeros(2, 3, 2), torch.tensor([3, 4]), 1.0), "example_lengths must lie"),
+    (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), 1.0, weights=torch.ones(3)), r"weights must be a \(2,\)"),
+    (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), 1.0, weights=[1.0, 1.0]), r"weights must be a \(2,\)"),
+    (lambda: dtak(torch.zeros(3, 2), torch.zeros(2, 2), 1.0, weights=torch.tensor([1.0, -1.0])), "finite and >= 0"),
+    (lambda: cdist_dtak(torch.zeros(1, 3, 2), torch.zeros(1, 2, 2), 1.0, weights=torch.tensor([1.0, float("nan")])),
+     "finite and >= 0"),
+    (lambda: multiscale_dtak(torch.zeros(10, 2), torch.tensor([0]), torch.tensor([3]), torch.zeros(1, 3, 2), None, 1.0,
+                             weights=torch.zeros(2)), "all 0"),
 ])
 def test_errors(call, match):
     with pytest.raises(ValueError, match=match):
@@ -397,3 +461,38 @@ def test_adaptive_sigma_errors():
         adaptive_sigma(torch.randn(2, 3, 1), nei=0.0)
     with pytest.raises(ValueError, match="do not vary"):
         adaptive_sigma(torch.ones(2, 3, 2), rule="median")
+
+
+# ------------------------------------------------------------------ consistency weights
+
+
+def test_consistency_weights_formula(gen):
+    ex, el = _batch(gen, 4, 9, 3, lmin=4)
+    seqs = [ex[e, :el[e]].numpy() for e in range(4)]
+    within = np.mean([s.var(0) for s in seqs], 0)
+    between = np.var([s.mean(0) for s in seqs], 0)
+    c = within / (within + between)
+    np.testing.assert_allclose(consistency_weights(ex, el).numpy(), c / c.mean(), rtol=1e-12)
+    padded = ex.clone()
+    padded[0, el[0]:] = 1e3  # padding is ignored
+    torch.testing.assert_close(consistency_weights(padded, el), consistency_weights(ex, el))
+    one = consistency_weights(ex[:1, :el[0]])  # a single example: nothing varies between examples
+    torch.testing.assert_close(one, torch.ones(3, dtype=torch.float64))
+
+
+def test_consistency_weights_drop_posture_offsets(gen):
+    """Dim 0 moves alike in every example; dim 1 sits still at a different posture in each; dim 2
+    moves and drifts a little: the weights order them 0 > 2 > 1, and dim 1 gets ~0."""
+    t = torch.linspace(0, 2 * math.pi, 30, dtype=torch.float64)
+    ex = torch.stack([torch.stack([t.sin(), torch.full_like(t, 3.0 * k), t.cos() + 0.3 * k], 1) for k in range(5)])
+    w = consistency_weights(ex)
+    assert w[1] == 0.0 and w[0] > w[2] > 0.5 and float(w.mean()) == pytest.approx(1.0)
+
+
+def test_consistency_weights_errors():
+    with pytest.raises(ValueError, match="do not move"):
+        consistency_weights(torch.ones(3, 4, 2))
+    with pytest.raises(ValueError, match="at least one example"):
+        consistency_weights(torch.zeros(0, 4, 2))
+    with pytest.raises(ValueError, match=r"\(E, Ly, D\)"):
+        consistency_weights(torch.zeros(4, 2))

@@ -336,6 +336,18 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
     assert r.retrieve(threshold=-1.0)
 
 
+def test_learned_aligner_weighs_its_raw_part(nod_corpus):
+    from torchgesture.retrieval import GestureRetriever
+
+    corpus, examples = nod_corpus
+    r = learned_retriever(steps=2, dim_weights="consistency").fit(corpus, examples, "nod", "head")
+    weighted = GestureRetriever.default(dim_weights="consistency").fit(corpus, examples, "nod", "head")
+    raw = r.aligner_.parts[0]
+    assert torch.equal(raw.weights, r.dim_weights_) and torch.equal(r.dim_weights_, weighted.dim_weights_)
+    assert raw.sigma == weighted.sigma_ and r.aligner.weights is None  # the width of the weighted frames
+    assert all(not hasattr(p, "weights") for p in r.aligner_.parts[1:])  # the encoders see the frames as they are
+
+
 def test_learned_aligner_one_encoder_alone(nod_corpus):
     corpus, examples = nod_corpus
     r = learned_retriever(steps=3, n_encoders=1, raw_weight=0.0).fit(corpus, examples, "nod", "head")

@@ -304,6 +304,67 @@ def test_paper_sigma_and_detrending(corpus):
     assert held_out_f(d, corpus)[2].f >= 0.7
 
 
+def _turning_head(rng, n_nods, seconds, fps=30):
+    """Head angles (yaw, pitch, roll): nods (two pitch cycles, 0.8-1.2 s) at random times while
+    the head turns to a new yaw every 2-5 s and holds it, a slow roll sway, and noise."""
+    n = int(seconds * fps)
+    head = np.zeros((n, 3))
+    t = 0
+    while t < n:
+        hold = int(rng.uniform(2, 5) * fps)
+        head[t:t + hold, 0] = rng.uniform(-40, 40)
+        t += hold
+    head[:, 2] = 3 * np.sin(np.arange(n) / fps * 0.7)
+    head += rng.normal(0, 0.5, head.shape)
+    spans = []
+    for a in np.sort(rng.choice(np.arange(2, int(seconds) - 3, 4), n_nods, replace=False)):
+        i0, m = int(a * fps), int(rng.uniform(0.8, 1.2) * fps)
+        head[i0:i0 + m, 1] += 12 * np.sin(np.linspace(0, 4 * np.pi, m))
+        spans.append((i0 / fps, (i0 + m) / fps))
+    return torch.from_numpy(head).float(), spans
+
+
+def test_consistency_weights_ignore_the_posture_the_examples_differ_in(tmp_path):
+    """Ground truth: nods made with the head turned anywhere. The unweighted kernel compares the
+    yaw too, so a nod turned away from the examples scores low; the consistency weights give yaw
+    ~0 (the examples hold different yaws and do not move in it) and rank every nod first."""
+    rng = np.random.default_rng(0)
+    ex, ex_spans = _turning_head(rng, 5, 40)
+    search, search_spans = _turning_head(rng, 15, 120)
+    write_npz(tmp_path / "ex.npz", {"head": ex}, 30.0)
+    write_npz(tmp_path / "search.npz", {"head": search}, 30.0)
+    examples = [Span(a, b, "nod", "ex") for a, b in ex_spans]
+    truth = [Span(a, b, "nod", "search") for a, b in search_spans]
+    plain = GestureRetriever.default().fit(tmp_path, examples, "nod", "head")
+    weighted = GestureRetriever.default(dim_weights="consistency").fit(tmp_path, examples, "nod", "head")
+    w = weighted.dim_weights_
+    assert plain.dim_weights_ is None and w.shape == (3,) and float(w.mean()) == pytest.approx(1.0)
+    assert w[0] < 0.2 and w[1] > 2.0  # yaw dropped, pitch (the nod) up-weighted
+    assert torch.equal(weighted.aligner_.weights, w) and weighted.aligner.weights is None  # the part given is untouched
+    from torchgesture.dtak import adaptive_sigma
+
+    assert weighted.sigma_ == pytest.approx(adaptive_sigma(weighted.example_frames_.double() * w.sqrt(),
+                                                           weighted.example_lengths_, rule="median"))
+    best_plain = best_threshold(plain.candidates("search"), truth)[1]
+    best_weighted = best_threshold(weighted.candidates("search"), truth)[1]
+    assert best_weighted.f >= 0.95 and best_weighted.f >= best_plain.f + 0.3, (best_plain, best_weighted)
+    # the examples-only threshold and the leave-one-out scores live in the weighted kernel too
+    assert torch.allclose(weighted.loo_scores_, loo_scores(weighted.example_frames_, weighted.example_lengths_,
+                                                           weighted.aligner_))
+    with pytest.raises(ValueError, match="dim_weights must be one of"):
+        GestureRetriever.default(dim_weights="fisher")
+    from torchgesture.models.encoder import EncodedAligner, FrameEncoder
+
+    r = GestureRetriever.default(dim_weights="consistency")
+    r.aligner = EncodedAligner(FrameEncoder(3))
+    with pytest.raises(ValueError, match="needs an aligner with per-dimension kernel weights"):
+        r.fit(tmp_path, examples, "nod", "head")
+    still = GestureRetriever.default(dim_weights="consistency")
+    write_npz(tmp_path / "still.npz", {"head": torch.zeros(300, 3)}, 30.0)
+    with pytest.raises(FormatError, match="cannot derive dimension weights"):
+        still.fit(tmp_path, [Span(1, 3, "nod", "still"), Span(5, 7, "nod", "still")], "nod", "head")
+
+
 def test_loo_scores_need_two_examples():
     from torchgesture.dtak import MultiScaleDTAK
 

@@ -99,3 +99,35 @@ def test_verdict_over_seeds_uses_the_mean_margin(rp):
     assert "seeds 0–2:" in words and rp._seed_names([0, 6, 7, 8, 9, 11]) == "0, 6–9, 11"
     table = rp.seeds_table(seeds)
     assert "| **mean ± sd** |" in table and "| a |" in table and "| 2 | 0.600 |" in table
+
+
+def test_dim_weights_benchmark_table_and_a_real_run(tmp_path):
+    """benchmarks/dim_weights.py: its table's means, margins and counts, then one real target
+    end to end on a tiny synthetic corpus (the four torchgesture settings through the protocol;
+    the corpus is too small for held-out search sessions, so this only checks that it runs)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location("dim_weights", ROOT / "benchmarks" / "dim_weights.py")
+        dw = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(dw)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+    def row(label, plain, weighted, mass, sdtw):
+        return {"label": label, "tg": [0.5, plain], "tg weighted": [0.6, weighted], "tg no contrast": [0.5, plain],
+                "tg weighted, no contrast": [0.6, weighted], "MASS": [0.4, mass], "sDTW": [0.4, sdtw]}
+
+    seeds = {0: [row("a", 0.6, 0.8, 0.5, 0.7), row("b", 0.4, 0.4, 0.5, 0.3)],   # means .5/.6, peers .5/.5
+             3: [row("a", 0.9, 0.7, 0.2, 0.6), row("b", 0.7, 0.7, 0.2, 0.6)]}   # means .8/.7, peers .2/.6
+    text = dw.seeds_table(seeds, peers=True)
+    assert "| 0 | 0.500 | 0.600 |" in text and "+0.000 / +0.100" in text and "+0.200 / +0.100" in text
+    assert "+0.100 / **+0.100**" in text and "on 1 of 2 corpora, worse on 1" in text
+    assert "| a | 0.75 | 0.75 |" in text
+
+    from torchgesture.datasets.synthetic import make_corpus
+
+    corpus = tmp_path / "synthetic"
+    make_corpus(corpus, minutes=4, seed=0)  # sessions 000 and 001 hold the examples, 002 is tune
+    out, plain = dw.tg_rows(corpus, "shake", "head", ["synth_002"], ["synth_001"])
+    assert set(out) == set(dw.TG) and plain.dim_weights_ is None
+    assert all(0.0 <= f <= 1.0 for pair in out.values() for f in pair)

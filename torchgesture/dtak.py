@@ -17,6 +17,10 @@ sequences of different lengths score at most ``(2 min(lx, ly) + w |lx - ly|) / (
 ``tau`` stays in ``[0, 1]`` for ``w`` in ``[0, 1]``. docs/dtak.md says why the retriever uses
 ``w < 1``.
 
+``weights`` (optional, ``(D,)``, >= 0) weigh the frame dimensions inside the kernel:
+``K[i, j] = exp(-sum_d weights[d] (x_id - y_jd)^2 / (2 sigma^2))`` (a diagonal bandwidth);
+:func:`consistency_weights` derives them from the examples.
+
 Two backends compute the same numbers (to ~1e-6):
 
 - ``"torch"``: device-agnostic and differentiable. One row at a time for the whole batch, using
@@ -38,7 +42,7 @@ import torch
 from torch import nn
 
 __all__ = ["gaussian_frame_kernel", "dtak", "cdist_dtak", "multiscale_dtak", "adaptive_sigma",
-           "DTAK", "MultiScaleDTAK"]
+           "consistency_weights", "DTAK", "MultiScaleDTAK"]
 
 Backend = Literal["auto", "torch", "numba"]
 SigmaRule = Literal["zhou", "median", "mean", "nn"]
@@ -112,6 +116,22 @@ def _check_sigma(sigma) -> float | torch.Tensor:
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"sigma must be a positive finite number, got {value}")
     return sigma.reshape(()) if isinstance(sigma, torch.Tensor) else value
+
+
+def _weight_scale(weights, ref: torch.Tensor) -> torch.Tensor | None:
+    """``sqrt(weights)`` in ``ref``'s dtype and device (frames times it give the weighted kernel),
+    or None for no weights."""
+    if weights is None:
+        return None
+    d = ref.shape[-1]
+    if not isinstance(weights, torch.Tensor) or weights.shape != (d,) or not weights.dtype.is_floating_point:
+        raise ValueError(f"weights must be a ({d},) float tensor (one per frame dimension), got "
+                         f"{tuple(weights.shape) if isinstance(weights, torch.Tensor) else type(weights).__name__}")
+    if not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
+        raise ValueError(f"weights must be finite and >= 0, got {weights.tolist()}")
+    if not bool((weights > 0).any()):
+        raise ValueError("weights are all 0: the kernel would ignore every dimension")
+    return weights.to(dtype=ref.dtype, device=ref.device).sqrt()
 
 
 def _check_index(name: str, t, what: str) -> torch.Tensor:
@@ -326,7 +346,8 @@ def _cdist_numba(x, xl, y, yl, gamma, warp) -> torch.Tensor:
 
 def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
                x_lengths: torch.Tensor | None = None, y_lengths: torch.Tensor | None = None,
-               backend: Backend = "auto", warp_weight: float = 1.0) -> torch.Tensor:
+               backend: Backend = "auto", warp_weight: float = 1.0,
+               weights: torch.Tensor | None = None) -> torch.Tensor:
     """DTAK between every sequence of ``x`` and every sequence of ``y`` (padded batches).
 
     Args:
@@ -338,6 +359,7 @@ def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
         backend: ``"auto"``, ``"torch"`` or ``"numba"`` (see the module docstring).
         warp_weight: weight ``w`` in ``[0, 1]`` of the kernel on vertical and horizontal steps
             (1: Zhou's DTAK; see the module docstring).
+        weights: ``(D,)`` per-dimension kernel weights (>= 0, not all 0); None = all 1.
 
     Returns:
         ``(N, M)`` tau in ``[0, 1]``, in the input dtype, on the input device.
@@ -355,8 +377,11 @@ def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
     warp = _check_warp(warp_weight)
     xl = _check_lengths("x_lengths", x_lengths, x.shape[0], x.shape[1], x.device)
     yl = _check_lengths("y_lengths", y_lengths, y.shape[0], y.shape[1], x.device)
+    scale = _weight_scale(weights, x)
     if x.shape[0] == 0 or y.shape[0] == 0:
         return x.new_zeros(x.shape[0], y.shape[0])
+    if scale is not None:
+        x, y = x * scale, y * scale
     if _use_numba(backend, (x, y), sigma):
         return _cdist_numba(x, xl, y, yl, _gamma(float(sigma)), warp)
     # Zero the padding so that non-finite padding cannot leak NaN into gradients.
@@ -366,11 +391,12 @@ def cdist_dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
 
 
 def dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
-         backend: Backend = "auto", warp_weight: float = 1.0) -> torch.Tensor:
+         backend: Backend = "auto", warp_weight: float = 1.0, weights: torch.Tensor | None = None) -> torch.Tensor:
     """DTAK of two sequences: ``x`` ``(Lx, D)``, ``y`` ``(Ly, D)`` -> 0-dim tau in ``[0, 1]``.
 
     With the default ``warp_weight=1`` warping is free: a time-stretched copy scores 1; with
-    ``warp_weight < 1`` it scores less (see the module docstring).
+    ``warp_weight < 1`` it scores less (see the module docstring). ``weights``: ``(D,)``
+    per-dimension kernel weights, as in :func:`cdist_dtak`.
 
     >>> x = torch.tensor([[0.0], [1.0], [1.0]])
     >>> dtak(x, torch.tensor([[0.0], [1.0]]), sigma=1.0)
@@ -382,7 +408,7 @@ def dtak(x: torch.Tensor, y: torch.Tensor, sigma: float | torch.Tensor,
     """
     _check_seq("x", x, 2, "(Lx, D)")
     _check_seq("y", y, 2, "(Ly, D)")
-    return cdist_dtak(x[None], y[None], sigma, backend=backend, warp_weight=warp_weight)[0, 0]
+    return cdist_dtak(x[None], y[None], sigma, backend=backend, warp_weight=warp_weight, weights=weights)[0, 0]
 
 
 def _plan(starts_sorted: np.ndarray, lmax: int, max_rows: int, max_starts: int):
@@ -408,7 +434,7 @@ def _plan(starts_sorted: np.ndarray, lmax: int, max_rows: int, max_starts: int):
 def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor,
                     examples: torch.Tensor, example_lengths: torch.Tensor | None,
                     sigma: float | torch.Tensor, backend: Backend = "auto",
-                    warp_weight: float = 1.0) -> torch.Tensor:
+                    warp_weight: float = 1.0, weights: torch.Tensor | None = None) -> torch.Tensor:
     """DTAK of every multi-scale segment of a stream against every example.
 
     ``out[s, l, e] = dtak(stream[starts[s] : starts[s] + lengths[l]], examples[e, :example_lengths[e]])``.
@@ -427,6 +453,7 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
         backend: ``"auto"``, ``"torch"`` or ``"numba"``.
         warp_weight: weight in ``[0, 1]`` of the kernel on vertical and horizontal steps (1:
             Zhou's DTAK; see the module docstring).
+        weights: ``(D,)`` per-dimension kernel weights (>= 0, not all 0); None = all 1.
 
     Returns:
         ``(S, L, E)`` tau in the stream's dtype and device.
@@ -449,6 +476,9 @@ def multiscale_dtak(stream: torch.Tensor, starts: torch.Tensor, lengths: torch.T
     _check_index("lengths", lengths, "(L,)")
     el = _check_lengths("example_lengths", example_lengths, examples.shape[0], examples.shape[1],
                         stream.device)
+    scale = _weight_scale(weights, stream)
+    if scale is not None:
+        stream, examples = stream * scale, examples * scale
     t_all = stream.shape[0]
     s_all, l_all, e_all = starts.numel(), lengths.numel(), examples.shape[0]
     if s_all == 0 or l_all == 0 or e_all == 0:
@@ -577,47 +607,104 @@ def adaptive_sigma(examples: torch.Tensor, example_lengths: torch.Tensor | None 
     return sigma
 
 
+def consistency_weights(examples: torch.Tensor, example_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-dimension kernel weights from the examples: how much of each dimension's variance is
+    motion inside the examples rather than posture differences between them.
+
+    For dimension ``d``, ``within_d`` is the mean over the examples of the variance of ``d``
+    inside each example, and ``between_d`` the variance over the examples of each example's mean
+    of ``d``; the weight is ``c_d = within_d / (within_d + between_d)`` (0 where ``d`` never
+    varies), scaled so the weights average 1. A dimension the examples move along scores near
+    1; one where they only rest at different postures (another actor's idle arm, a head turned
+    aside) scores near 0, so the kernel stops comparing it. ``docs/retrieval.md`` has the
+    measurements behind it.
+
+    Args:
+        examples: ``(E, Ly, D)`` padded examples.
+        example_lengths: ``(E,)`` lengths; None = all ``Ly``.
+
+    Returns:
+        ``(D,)`` float64 weights, >= 0, mean 1.
+
+    >>> t = torch.linspace(0, 6.28, 20)
+    >>> ex = torch.stack([torch.stack([t.sin(), torch.full_like(t, float(k))], 1) for k in range(3)])
+    >>> consistency_weights(ex)   # dim 0 moves alike in every example; dim 1 is a posture per example
+    tensor([2., 0.], dtype=torch.float64)
+    """
+    _check_seq("examples", examples, 3, "(E, Ly, D)")
+    el = _check_lengths("example_lengths", example_lengths, examples.shape[0], examples.shape[1], examples.device)
+    if examples.shape[0] == 0:
+        raise ValueError("consistency_weights needs at least one example")
+    seqs = [examples[i, :n].detach().to(torch.float64) for i, n in enumerate(el.tolist())]
+    within = torch.stack([x.var(0, unbiased=False) for x in seqs]).mean(0)
+    between = torch.stack([x.mean(0) for x in seqs]).var(0, unbiased=False)
+    total = within + between
+    c = torch.where(total > 0, within / torch.where(total > 0, total, 1.0), 0.0)
+    if not bool((c > 0).any()):
+        raise ValueError("the examples do not move in any dimension: no weight can be derived")
+    return c / c.mean()
+
+
 class DTAK(nn.Module):
     """:func:`cdist_dtak` as a module: ``forward(x, y, x_lengths=None, y_lengths=None)`` -> (N, M).
+    ``weights`` (a buffer, ``(D,)`` or None) are the per-dimension kernel weights.
 
     >>> DTAK(sigma=1.0)(torch.zeros(2, 3, 1), torch.zeros(1, 2, 1)).shape
     torch.Size([2, 1])
     """
 
-    def __init__(self, sigma: float, backend: Backend = "auto", warp_weight: float = 1.0):
+    def __init__(self, sigma: float, backend: Backend = "auto", warp_weight: float = 1.0,
+                 weights: torch.Tensor | None = None):
         super().__init__()
         self.sigma = _check_sigma(sigma)
         self.backend = _check_backend(backend)
         self.warp_weight = _check_warp(warp_weight)
+        self.register_buffer("weights", weights)
 
     def forward(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
                 y_lengths: torch.Tensor | None = None) -> torch.Tensor:
         return cdist_dtak(x, y, self.sigma, x_lengths, y_lengths, backend=self.backend,
-                          warp_weight=self.warp_weight)
+                          warp_weight=self.warp_weight, weights=self.weights)
 
     def extra_repr(self) -> str:
-        return f"sigma={self.sigma}, backend={self.backend!r}, warp_weight={self.warp_weight}"
+        return _module_repr(self)
 
 
 class MultiScaleDTAK(nn.Module):
     """:func:`multiscale_dtak` as a module:
     ``forward(stream, starts, lengths, examples, example_lengths=None)`` -> (S, L, E).
+    ``weights`` (a buffer, ``(D,)`` or None) are the per-dimension kernel weights; its
+    ``pairwise(x, y, x_lengths, y_lengths)`` is :func:`cdist_dtak` with the same kernel.
 
     >>> m = MultiScaleDTAK(sigma=1.0)
     >>> m(torch.zeros(10, 3), torch.arange(4), torch.tensor([3, 5]), torch.zeros(2, 4, 3)).shape
     torch.Size([4, 2, 2])
     """
 
-    def __init__(self, sigma: float, backend: Backend = "auto", warp_weight: float = 1.0):
+    def __init__(self, sigma: float, backend: Backend = "auto", warp_weight: float = 1.0,
+                 weights: torch.Tensor | None = None):
         super().__init__()
         self.sigma = _check_sigma(sigma)
         self.backend = _check_backend(backend)
         self.warp_weight = _check_warp(warp_weight)
+        self.register_buffer("weights", weights)
 
     def forward(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor,
                 examples: torch.Tensor, example_lengths: torch.Tensor | None = None) -> torch.Tensor:
         return multiscale_dtak(stream, starts, lengths, examples, example_lengths, self.sigma,
-                               backend=self.backend, warp_weight=self.warp_weight)
+                               backend=self.backend, warp_weight=self.warp_weight, weights=self.weights)
+
+    def pairwise(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
+                 y_lengths: torch.Tensor | None = None) -> torch.Tensor:
+        return cdist_dtak(x, y, self.sigma, x_lengths, y_lengths, backend=self.backend,
+                          warp_weight=self.warp_weight, weights=self.weights)
 
     def extra_repr(self) -> str:
-        return f"sigma={self.sigma}, backend={self.backend!r}, warp_weight={self.warp_weight}"
+        return _module_repr(self)
+
+
+def _module_repr(m: nn.Module) -> str:
+    text = f"sigma={m.sigma}, backend={m.backend!r}, warp_weight={m.warp_weight}"
+    if m.weights is not None:
+        text += ", weights=[" + ", ".join(f"{w:.2f}" for w in m.weights.tolist()) + "]"
+    return text

@@ -23,7 +23,7 @@ _EXPORTS = {
     "multiscale_segments": ".segment",
     "segment_std": ".prefilter", "prefilter_mask": ".prefilter",
     "dtak": ".dtak", "cdist_dtak": ".dtak", "multiscale_dtak": ".dtak",
-    "gaussian_frame_kernel": ".dtak", "adaptive_sigma": ".dtak",
+    "gaussian_frame_kernel": ".dtak", "adaptive_sigma": ".dtak", "consistency_weights": ".dtak",
     "soft_dtak": ".soft_dtak", "soft_cdist_dtak": ".soft_dtak", "soft_dtak_from_kernel": ".soft_dtak",
     "prosody_features": ".speech", "prosody_from_file": ".speech",
     "forward_backward": ".dbn", "viterbi": ".dbn", "sample_paths": ".dbn", "gaussian_log_prob": ".dbn",
@@ -47,6 +47,7 @@ if TYPE_CHECKING:
     from .dtak import (  # noqa: F401
         adaptive_sigma,
         cdist_dtak,
+        consistency_weights,
         dtak,
         gaussian_frame_kernel,
         multiscale_dtak,

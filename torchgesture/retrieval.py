@@ -49,8 +49,8 @@ from .reduce import Reduction, TemporalReducer, original_span, reduce_span
 from .segment import MultiScaleSegmenter, Segmentation
 
 __all__ = [
-    "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "SessionScores", "FoldResult",
-    "ThresholdFit",
+    "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "DIM_WEIGHT_RULES", "SessionScores",
+    "FoldResult", "ThresholdFit",
     "greedy_nms", "candidate_spans", "apply_threshold", "best_threshold", "fit_threshold",
     "loo_scores", "pairwise_dtak", "examples_threshold", "GestureRetriever",
 ]
@@ -68,6 +68,8 @@ DEFAULT_SIGMA_RULE = "median"
 DEFAULT_WARP_WEIGHT = 0.0
 #: The rules :func:`~torchgesture.dtak.adaptive_sigma` knows.
 SIGMA_RULES = ("median", "zhou", "mean", "nn")
+#: The ``dim_weights`` choices of :class:`GestureRetriever` (``None``: unweighted kernel).
+DIM_WEIGHT_RULES = (None, "consistency")
 
 
 def _median(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
@@ -381,7 +383,7 @@ def pairwise_dtak(aligner: nn.Module, x: torch.Tensor, y: torch.Tensor, x_length
     from .dtak import cdist_dtak
 
     return cdist_dtak(x, y, aligner.sigma, x_lengths, y_lengths, backend=getattr(aligner, "backend", "auto"),
-                      warp_weight=getattr(aligner, "warp_weight", 1.0))
+                      warp_weight=getattr(aligner, "warp_weight", 1.0), weights=getattr(aligner, "weights", None))
 
 
 def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float = 0.9) -> float:
@@ -478,6 +480,12 @@ class GestureRetriever(nn.Module):
             angles) to the angles, ``(T, 2D)`` features z-normalised together: finds gestures
             that are velocity bursts on a drifting posture (the synthetic nods and shakes), not
             a default (it loses real arm gestures; ``docs/retrieval.md``).
+        dim_weights: ``None`` (every dimension weighs 1 in the DTAK frame kernel) or
+            ``"consistency"``: at :meth:`fit`, weigh each dimension by how much of its variance
+            in the target's examples is motion rather than posture differences between them
+            (:func:`~torchgesture.dtak.consistency_weights`); ``sigma_rule`` then measures the
+            weighted frames. It raised the search F on real and synthetic corpora
+            (``docs/retrieval.md``); the aligner must have ``weights``.
 
     Attributes (after :meth:`fit`):
         label_, region_: the target gesture and its region.
@@ -487,6 +495,7 @@ class GestureRetriever(nn.Module):
         loo_scores_: ``(E,)`` leave-one-out scores of the examples (:func:`loo_scores`).
         default_threshold_: the examples-only threshold.
         aligner_, sigma_: the aligner in use and its kernel width.
+        dim_weights_: ``(D,)`` the kernel's dimension weights, or ``None``.
         threshold_fit_: the :class:`ThresholdFit` of :meth:`fit_threshold` (or ``None``).
 
     Example (one session with a nod every 10 s; two of them are the examples)::
@@ -508,7 +517,7 @@ class GestureRetriever(nn.Module):
                  normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = True,
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
-                 detrend_s: float | None = None, velocity: bool = False):
+                 detrend_s: float | None = None, velocity: bool = False, dim_weights: str | None = None):
         super().__init__()
         self.reducer = reducer
         self.segmenter = segmenter
@@ -534,6 +543,9 @@ class GestureRetriever(nn.Module):
         if not isinstance(velocity, bool):
             raise ValueError(f"velocity must be True or False, got {velocity!r}")
         self.velocity = velocity
+        if dim_weights not in DIM_WEIGHT_RULES:
+            raise ValueError(f"dim_weights must be one of {', '.join(map(repr, DIM_WEIGHT_RULES))}, got {dim_weights!r}")
+        self.dim_weights = dim_weights
         self.threshold_fit_: ThresholdFit | None = None
         self._streams: dict[str, tuple[torch.Tensor, float]] = {}
         self._reductions: dict[str, Reduction] = {}
@@ -721,13 +733,27 @@ class GestureRetriever(nn.Module):
         self.prefilter_ = clone(self.prefilter).fit(stds.double().numpy())
         self._prefilter_module = (Prefilter.from_estimator(self.prefilter_)
                                   if getattr(self.prefilter_, "kernel", "linear") == "linear" else None)
-        self.aligner_ = self.aligner
+        self.aligner_ = self.aligner if self.sigma_rule is None and self.dim_weights is None else copy.deepcopy(self.aligner)
+        self.dim_weights_ = None
+        kernel_frames = self.example_frames_
+        if self.dim_weights is not None:
+            from .dtak import consistency_weights
+
+            if not hasattr(self.aligner_, "weights"):
+                raise ValueError(f"dim_weights={self.dim_weights!r} needs an aligner with per-dimension kernel weights "
+                                 f"(MultiScaleDTAK, LearnedAligner), got {type(self.aligner_).__name__}")
+            try:
+                self.dim_weights_ = consistency_weights(self.example_frames_, self.example_lengths_)
+            except ValueError as err:
+                raise FormatError(where, f"cannot derive dimension weights from the {label!r} examples ({region}): "
+                                  f"{err}") from None
+            self.aligner_.weights = self.dim_weights_
+            kernel_frames = self.example_frames_.double() * self.dim_weights_.sqrt()  # the frames the kernel sees
         if self.sigma_rule is not None:
             from .dtak import adaptive_sigma
 
-            self.aligner_ = copy.deepcopy(self.aligner)
             try:
-                self.aligner_.sigma = adaptive_sigma(self.example_frames_, self.example_lengths_, rule=self.sigma_rule,
+                self.aligner_.sigma = adaptive_sigma(kernel_frames, self.example_lengths_, rule=self.sigma_rule,
                                                      factor=self.sigma_factor)
             except ValueError as err:
                 raise FormatError(where, f"cannot derive sigma from the {label!r} examples ({region}): {err}") from None

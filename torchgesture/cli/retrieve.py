@@ -55,6 +55,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--velocity", action="store_true",
                         help="append the angles' velocities to them as features (finds velocity bursts on a "
                              "drifting posture; off by default, see docs/retrieval.md)")
+    parser.add_argument("--dim-weights", choices=("none", "consistency"), default="none",
+                        help="weigh each dimension in the DTAK frame kernel: consistency = by how much of its "
+                             "variance in the examples is motion rather than posture differences between them "
+                             "(raised the search F on real and synthetic corpora, docs/retrieval.md); "
+                             "default none")
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
@@ -123,7 +128,8 @@ def run(args) -> int:
         if missing:
             raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
                               f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
-    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity}
+    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity,
+               "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
     if args.warp_weight is not None:
         options["warp_weight"] = args.warp_weight
     if args.contrast is not None:
@@ -182,13 +188,16 @@ def run(args) -> int:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
                    "warp_weight": warp, "encoder_steps": args.encoder_steps,
-                   "velocity": retriever.velocity, "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
+                   "velocity": retriever.velocity, "dim_weights": None if retriever.dim_weights_ is None
+                   else [round(w, 4) for w in retriever.dim_weights_.tolist()],
+                   "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
-          f"warp weight {warp:g}; contrast {'on' if contrast else 'off'}; "
+          f"warp weight {warp:g}; {'consistency-weighted dimensions; ' if retriever.dim_weights_ is not None else ''}"
+          f"contrast {'on' if contrast else 'off'}; "
           f"{f'learned encoder ({args.encoder_steps} steps); ' if args.encoder_steps else ''}"
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0

@@ -624,6 +624,8 @@ class LearnedAligner(nn.Module):
         n_encoders: how many encoders to train and average.
         raw_weight: the raw-angle DTAK's share of the score (0: embeddings only).
         sigma: the raw-angle kernel width (the retriever's ``sigma_rule`` replaces it at fit).
+        weights: the raw-angle kernel's ``(D,)`` dimension weights (None: unweighted; the
+            retriever's ``dim_weights`` sets them at fit).
         encoder_sigma: the kernel width on the unit-sphere embeddings.
         warp_weight: DTAK's warping-step weight (the retriever's default, 0).
         seed: the first training seed (same seeds, same encoders).
@@ -636,7 +638,7 @@ class LearnedAligner(nn.Module):
 
     def __init__(self, steps: int = DEFAULT_STEPS, n_encoders: int = 2, raw_weight: float = 0.5, sigma: float = 1.0,
                  encoder_sigma: float = DEFAULT_SIGMA, warp_weight: float = 0.0, seed: int = 0,
-                 backend: str = "auto", **train_options):
+                 backend: str = "auto", weights: torch.Tensor | None = None, **train_options):
         super().__init__()
         for name, value in (("steps", steps), ("n_encoders", n_encoders)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -648,7 +650,7 @@ class LearnedAligner(nn.Module):
             raise ValueError(f"raw_weight must be in [0, 1), got {raw_weight!r}")
         self.steps, self.n_encoders, self.raw_weight = steps, n_encoders, float(raw_weight)
         self.sigma, self.encoder_sigma = float(sigma), float(encoder_sigma)
-        self.seed, self.backend = seed, backend
+        self.seed, self.backend, self.weights = seed, backend, weights
         self.warp_weight = _check_warp(warp_weight)
         self.train_options = train_options
 
@@ -672,7 +674,7 @@ class LearnedAligner(nn.Module):
             encoded[-1].history = module.history
         if self.raw_weight == 0 and len(encoded) == 1:
             return encoded[0]
-        parts = [MultiScaleDTAK(self.sigma, self.backend, self.warp_weight)] if self.raw_weight else []
+        parts = [MultiScaleDTAK(self.sigma, self.backend, self.warp_weight, self.weights)] if self.raw_weight else []
         weights = ([self.raw_weight] if self.raw_weight else []) + [(1 - self.raw_weight) / len(encoded)] * len(encoded)
         return AlignerEnsemble(parts + encoded, weights)
 
