@@ -58,12 +58,7 @@ def peer_rows(corpus: Path, label: str, base: GestureRetriever, tune: list[str],
     """MASS and sDTW end to end, on the retriever's z-normalised streams (as ``retrieval_peers``)."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
-    streams = {n: base._region(n) for n in names}
-    durations = {n: len(x) / fps for n, (x, fps) in streams.items()}
-    examples = []
-    for s in base.examples_:
-        x, fps = base._region(s.session)
-        examples.append(x[round(s.start * fps):round(s.end * fps)].double().numpy())
+    streams, durations, examples = rp.peer_inputs(base, names)
     out = {}
     for method, find in (("MASS", rp.mass_candidates), ("sDTW", rp.sdtw_candidates)):
         cands = {n: find(n, label, streams[n][0].double().numpy(), streams[n][1], examples) for n in names}

@@ -241,6 +241,18 @@ def protocol(cands: dict[str, list[Span]], durations: dict[str, float], truth: l
     return fit.test, precision_recall_f(det, truth, label, search), fit.threshold
 
 
+def peer_inputs(base: GestureRetriever, names: list[str]) -> tuple[dict, dict, list[np.ndarray]]:
+    """What the peers see: the corpus-z-normalised angles of a fitted retriever (its ZNorm),
+    unreduced: ``({session: (stream, fps)}, {session: seconds}, [example (m_e, D) float64])``."""
+    streams = {n: base._region(n) for n in names}
+    durations = {n: len(x) / fps for n, (x, fps) in streams.items()}
+    examples = []
+    for s in base.examples_:
+        x, fps = base._region(s.session)
+        examples.append(x[round(s.start * fps):round(s.end * fps)].double().numpy())
+    return streams, durations, examples
+
+
 def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
                ablation: bool = True, tg_options: dict | None = None, variants: bool = True) -> dict:
     """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``
@@ -267,13 +279,7 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
     base, base_scores = run_tg("tg no contrast", {"contrast": False})
     run_tg("tg learned", {}, learned_retriever)
 
-    # the peers see the corpus-z-normalised angles (the retriever's ZNorm), unreduced
-    streams = {n: base._region(n) for n in names}
-    durations = {n: len(x) / fps for n, (x, fps) in streams.items()}
-    examples = []
-    for s in base.examples_:
-        x, fps = base._region(s.session)
-        examples.append(x[round(s.start * fps):round(s.end * fps)].double().numpy())
+    streams, durations, examples = peer_inputs(base, names)
     for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
         t0 = time.perf_counter()
         cands = {n: fn(n, label, streams[n][0].double().numpy(), streams[n][1], examples) for n in names}

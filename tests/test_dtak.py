@@ -492,6 +492,10 @@ def test_consistency_weights_drop_posture_offsets(gen):
 def test_consistency_weights_errors():
     with pytest.raises(ValueError, match="do not move"):
         consistency_weights(torch.ones(3, 4, 2))
+    # tiny but consistent motion is consistent: the ratio, not the size, decides
+    t = torch.linspace(0, 1, 10, dtype=torch.float64)
+    w = consistency_weights(torch.stack([torch.stack([t, 0.3 + 1e-6 * t, torch.full_like(t, 0.3)], 1)] * 2))
+    assert w.tolist() == pytest.approx([1.5, 1.5, 0.0])
     with pytest.raises(ValueError, match="at least one example"):
         consistency_weights(torch.zeros(0, 4, 2))
     with pytest.raises(ValueError, match=r"\(E, Ly, D\)"):

@@ -336,16 +336,28 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
     assert r.retrieve(threshold=-1.0)
 
 
-def test_learned_aligner_weighs_its_raw_part(nod_corpus):
+def test_learned_aligner_with_dimension_weights(nod_corpus):
+    """dim_weights reach every part: the raw kernel is weighted, and each encoder learns from and
+    encodes the frames scaled by sqrt(weight)."""
     from torchgesture.retrieval import GestureRetriever
 
     corpus, examples = nod_corpus
-    r = learned_retriever(steps=2, dim_weights="consistency").fit(corpus, examples, "nod", "head")
+    r = learned_retriever(steps=3, dim_weights="consistency").fit(corpus, examples, "nod", "head")
     weighted = GestureRetriever.default(dim_weights="consistency").fit(corpus, examples, "nod", "head")
-    raw = r.aligner_.parts[0]
+    raw, e0, e1 = r.aligner_.parts
     assert torch.equal(raw.weights, r.dim_weights_) and torch.equal(r.dim_weights_, weighted.dim_weights_)
     assert raw.sigma == weighted.sigma_ and r.aligner.weights is None  # the width of the weighted frames
-    assert all(not hasattr(p, "weights") for p in r.aligner_.parts[1:])  # the encoders see the frames as they are
+    scale = r.dim_weights_.sqrt().float()
+    streams, windows = negative_windows(r)
+    for part, seed in ((e0, 0), (e1, 1)):
+        assert torch.equal(part.input_scale, scale)
+        ref = train_encoder(r.example_frames_ * scale, r.example_lengths_, [x * scale for x in streams],
+                            windows=windows, steps=3, seed=seed, progress=False)
+        assert all(torch.equal(x, y) for x, y in zip(part.encoder.state_dict().values(), ref.state_dict().values()))
+        x = torch.randn(20, 3, dtype=torch.float64)
+        torch.testing.assert_close(part.encode(x), ref.eval()(x * scale.double()).double())
+    with pytest.raises(ValueError, match=r"input_scale must have shape \(3,\)"):
+        EncodedAligner(e0.encoder, input_scale=torch.ones(2))
 
 
 def test_learned_aligner_one_encoder_alone(nod_corpus):

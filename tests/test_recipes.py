@@ -167,6 +167,7 @@ def _check_retrieval(exp: Path, gestures: list[str], region: str) -> None:
         th = json.loads((exp / f"threshold_{g}.json").read_text())
         assert th["policy"] == "cv" and len(th["folds"]) == 3 and not math.isnan(th["threshold"])
         assert th["velocity"] == (region == "head")  # retrieval_velocity: the head recipes' detectors see velocities
+        assert th["dim_weights"] is None  # retrieval_dim_weights: none
         det = read_csv(exp / f"detections_{g}.csv")
         assert {d.label for d in det} <= {g}
         assert all(d.score is not None and d.score >= th["threshold"] for d in det)

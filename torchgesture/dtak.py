@@ -616,8 +616,10 @@ def consistency_weights(examples: torch.Tensor, example_lengths: torch.Tensor | 
     of ``d``; the weight is ``c_d = within_d / (within_d + between_d)`` (0 where ``d`` never
     varies), scaled so the weights average 1. A dimension the examples move along scores near
     1; one where they only rest at different postures (another actor's idle arm, a head turned
-    aside) scores near 0, so the kernel stops comparing it. ``docs/retrieval.md`` has the
-    measurements behind it.
+    aside) scores near 0, so the kernel stops comparing it. The ratio is taken however small the
+    variances: a channel the examples barely move in but hold at one common value is consistent
+    (weight near the top) — real channels do that (a wrist roll fixed in most takes).
+    ``docs/retrieval.md`` has the measurements behind it.
 
     Args:
         examples: ``(E, Ly, D)`` padded examples.

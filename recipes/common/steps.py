@@ -110,6 +110,8 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detrend", type=_detrend, default=None, help="seconds of moving average removed first")
     p.add_argument("--velocity", choices=("true", "false"), default="false",
                    help="append the angles' velocities to them as features")
+    p.add_argument("--dim-weights", choices=("none", "consistency"), default="none",
+                   help="weigh the DTAK kernel's dimensions by their consistency in the examples")
 
 
 def retriever_options(args) -> dict:
@@ -117,7 +119,7 @@ def retriever_options(args) -> dict:
     return {"sigma": args.sigma, "n_codes": args.codes, "max_gap": args.max_gap, "start_step": args.start_step,
             "n_scales": args.scales, "nu": args.nu, "target_accuracy": args.target_accuracy,
             "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend,
-            "velocity": args.velocity == "true"}
+            "velocity": args.velocity == "true", "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
 
 
 def retriever(args):
@@ -206,6 +208,7 @@ def tune_one(args, gesture: str, path: Path) -> None:
     r = fitted(args, gesture)
     policy = str(args.policy)
     out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity,
+           "dim_weights": None if r.dim_weights_ is None else r.dim_weights_.tolist(),
            "examples_threshold": r.default_threshold_, "loo_scores": r.loo_scores_.tolist()}
     if policy == "cv":
         tune = sessions_in(args.corpus, "tune")

@@ -468,20 +468,27 @@ class EncodedAligner(nn.Module):
     """
 
     def __init__(self, encoder: FrameEncoder, sigma: float = DEFAULT_SIGMA, backend: str = "auto",
-                 warp_weight: float = 1.0):
+                 warp_weight: float = 1.0, input_scale: torch.Tensor | None = None):
         super().__init__()
         if not isinstance(encoder, FrameEncoder):
             raise ValueError(f"encoder must be a FrameEncoder, got {type(encoder).__name__}")
         if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+        if input_scale is not None and tuple(input_scale.shape) != (encoder.in_dim,):
+            raise ValueError(f"input_scale must have shape ({encoder.in_dim},), got {tuple(input_scale.shape)}")
         self.encoder, self.sigma, self.backend = encoder.eval(), float(sigma), backend
         self.warp_weight = _check_warp(warp_weight)
+        #: ``(D,)`` factors the frames are multiplied by before encoding (the encoder was trained on
+        #: frames so scaled), or None
+        self.register_buffer("input_scale", input_scale)
         #: the training history (:attr:`EncoderTraining.history`) when :class:`LearnedAligner` trained it
         self.history: list | None = None
 
     @torch.no_grad()
     def encode(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """Encoded frames in ``x``'s dtype (``(T, D)`` or padded ``(N, T, D)``)."""
+        if self.input_scale is not None:
+            x = x * self.input_scale.to(x.dtype)
         return self.encoder(x, lengths).to(x.dtype)
 
     def forward(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor, examples: torch.Tensor,
@@ -624,8 +631,9 @@ class LearnedAligner(nn.Module):
         n_encoders: how many encoders to train and average.
         raw_weight: the raw-angle DTAK's share of the score (0: embeddings only).
         sigma: the raw-angle kernel width (the retriever's ``sigma_rule`` replaces it at fit).
-        weights: the raw-angle kernel's ``(D,)`` dimension weights (None: unweighted; the
-            retriever's ``dim_weights`` sets them at fit).
+        weights: ``(D,)`` dimension weights (None: unweighted; the retriever's ``dim_weights``
+            sets them at fit): the raw-angle kernel's, and the encoders learn from and encode
+            frames scaled by their square root (:attr:`EncodedAligner.input_scale`).
         encoder_sigma: the kernel width on the unit-sphere embeddings.
         warp_weight: DTAK's warping-step weight (the retriever's default, 0).
         seed: the first training seed (same seeds, same encoders).
@@ -664,13 +672,19 @@ class LearnedAligner(nn.Module):
         if not streams:
             raise ValueError(f"no candidate window outside the {retriever.label_!r} examples to learn negatives from")
         hard = [f[i, :n] for f, lengths in retriever.contrast_frames_.values() for i, n in enumerate(lengths.tolist())]
+        examples = retriever.example_frames_
+        # with dimension weights the encoders learn from, and later encode, the frames the weighted
+        # kernel compares: each dimension times sqrt(weight)
+        scale = None if self.weights is None else self.weights.sqrt().float()
+        if scale is not None:
+            streams, hard, examples = [x * scale for x in streams], [h * scale for h in hard], examples * scale
         encoded = []
         for k in range(self.n_encoders):
-            encoder, module = train_encoder(retriever.example_frames_, retriever.example_lengths_, streams,
+            encoder, module = train_encoder(examples, retriever.example_lengths_, streams,
                                             windows=windows, hard_negatives=hard, steps=self.steps,
                                             sigma=self.encoder_sigma, seed=self.seed + k, progress=progress,
                                             return_module=True, **self.train_options)
-            encoded.append(EncodedAligner(encoder, self.encoder_sigma, self.backend, self.warp_weight))
+            encoded.append(EncodedAligner(encoder, self.encoder_sigma, self.backend, self.warp_weight, scale))
             encoded[-1].history = module.history
         if self.raw_weight == 0 and len(encoded) == 1:
             return encoded[0]
