@@ -172,7 +172,8 @@ def test_dimension_weights_match_reference(gen, backend):
     for si, a in enumerate(starts.tolist()):
         for li, n in enumerate(lengths.tolist()):
             for e in range(3):
-                assert float(ms[si, li, e]) == pytest.approx(ref_dtak(stream[a:a + n], y[e, :yl[e]], 0.8, 1.0, w), abs=1e-6)
+                expect = ref_dtak(stream[a:a + n], y[e, :yl[e]], 0.8, 1.0, w)
+                assert float(ms[si, li, e]) == pytest.approx(expect, abs=1e-6)
 
 
 def test_zero_weight_ignores_a_dimension_and_ones_change_nothing(gen):
@@ -183,7 +184,8 @@ def test_zero_weight_ignores_a_dimension_and_ones_change_nothing(gen):
     w = torch.tensor([1.0, 0.0], dtype=torch.float64)
     noisy = x.clone()
     noisy[..., 1] += 100 * torch.randn(noisy.shape[:2], generator=gen, dtype=torch.float64)
-    torch.testing.assert_close(cdist_dtak(noisy, y, 0.7, xl, yl, weights=w), cdist_dtak(x[..., :1], y[..., :1], 0.7, xl, yl))
+    torch.testing.assert_close(cdist_dtak(noisy, y, 0.7, xl, yl, weights=w),
+                               cdist_dtak(x[..., :1], y[..., :1], 0.7, xl, yl))
 
 
 def test_weights_gradcheck_torch_backend(gen):

@@ -544,7 +544,8 @@ class GestureRetriever(nn.Module):
             raise ValueError(f"velocity must be True or False, got {velocity!r}")
         self.velocity = velocity
         if dim_weights not in DIM_WEIGHT_RULES:
-            raise ValueError(f"dim_weights must be one of {', '.join(map(repr, DIM_WEIGHT_RULES))}, got {dim_weights!r}")
+            raise ValueError(f"dim_weights must be one of {', '.join(map(repr, DIM_WEIGHT_RULES))}, "
+                             f"got {dim_weights!r}")
         self.dim_weights = dim_weights
         self.threshold_fit_: ThresholdFit | None = None
         self._streams: dict[str, tuple[torch.Tensor, float]] = {}
@@ -733,7 +734,8 @@ class GestureRetriever(nn.Module):
         self.prefilter_ = clone(self.prefilter).fit(stds.double().numpy())
         self._prefilter_module = (Prefilter.from_estimator(self.prefilter_)
                                   if getattr(self.prefilter_, "kernel", "linear") == "linear" else None)
-        self.aligner_ = self.aligner if self.sigma_rule is None and self.dim_weights is None else copy.deepcopy(self.aligner)
+        fitted_here = self.sigma_rule is not None or self.dim_weights is not None  # the part given stays untouched
+        self.aligner_ = copy.deepcopy(self.aligner) if fitted_here else self.aligner
         self.dim_weights_ = None
         kernel_frames = self.example_frames_
         if self.dim_weights is not None:

@@ -133,8 +133,8 @@ synthesis_session() {
   echo "$pick"
 }
 
-# `torchgesture retrieve` has options for sigma, the warp weight, contrast, detrending, velocity and dimension weights; the other retrieval
-# settings are its fixed defaults (the paper's), which stages 1-3 must then use as well
+# `torchgesture retrieve` has options for sigma, the warp weight, contrast, detrending, velocity and dimension
+# weights; the other retrieval settings are its fixed defaults (the paper's), which stages 1-3 must then use as well
 check_retrieve_settings() {
   local bad=() key want
   for key in reduce_codes=32 reduce_max_gap=5 segment_start_step=5 segment_scales=30 prefilter_nu=0.05 \

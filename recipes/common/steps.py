@@ -119,7 +119,8 @@ def retriever_options(args) -> dict:
     return {"sigma": args.sigma, "n_codes": args.codes, "max_gap": args.max_gap, "start_step": args.start_step,
             "n_scales": args.scales, "nu": args.nu, "target_accuracy": args.target_accuracy,
             "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend,
-            "velocity": args.velocity == "true", "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
+            "velocity": args.velocity == "true",
+            "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
 
 
 def retriever(args):
