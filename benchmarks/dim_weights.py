@@ -30,7 +30,10 @@ from _results import ROOT, write_section
 from torchgesture.io.annotations import read_csv
 from torchgesture.retrieval import GestureRetriever, candidate_spans
 
-TG = ("tg", "tg weighted", "tg no contrast", "tg weighted, no contrast")
+#: The torchgesture settings measured: ``(dim_weights, contrast)`` → the name in the tables.
+SETTINGS = {(None, True): "tg", ("consistency", True): "tg weighted", (None, False): "tg no contrast",
+            ("consistency", False): "tg weighted, no contrast"}
+TG = tuple(SETTINGS.values())
 PAGE = ROOT / "docs" / "retrieval.md"
 
 
@@ -38,20 +41,16 @@ def tg_rows(corpus: Path, label: str, region: str, tune: list[str], search: list
     """``{method: [tune CV F, search F]}`` for the four torchgesture settings, and the fitted plain retriever."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
-    out, plain = {}, None
-    for weights in (None, "consistency"):
-        r = GestureRetriever.default(dim_weights=weights).fit(corpus, corpus / "examples.csv", label, region)
-        if plain is None:
-            plain = r
-        for contrast in (True, False):
-            scores = {n: r.score_session(n, contrast=contrast) for n in names}
-            cands = {n: candidate_spans(scores[n], contrast=contrast) for n in names}
-            tune_prf, search_prf, _ = rp.protocol(cands, {n: scores[n].duration for n in names}, truth, label,
-                                                  tune, search)
-            name = ("tg weighted" if weights else "tg") + ("" if contrast else (", no contrast" if weights
-                                                                                 else " no contrast"))
-            out[name] = [tune_prf.f, search_prf.f]
-    return out, plain
+    fitted = {w: GestureRetriever.default(dim_weights=w).fit(corpus, corpus / "examples.csv", label, region)
+              for w in (None, "consistency")}
+    out = {}
+    for (weights, contrast), name in SETTINGS.items():
+        scores = {n: fitted[weights].score_session(n, contrast=contrast) for n in names}
+        cands = {n: candidate_spans(scores[n], contrast=contrast) for n in names}
+        tune_prf, search_prf, _ = rp.protocol(cands, {n: scores[n].duration for n in names}, truth, label,
+                                              tune, search)
+        out[name] = [tune_prf.f, search_prf.f]
+    return out, fitted[None]
 
 
 def peer_rows(corpus: Path, label: str, base: GestureRetriever, tune: list[str], search: list[str]) -> dict:

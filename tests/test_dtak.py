@@ -196,8 +196,11 @@ def test_weights_gradcheck_torch_backend(gen):
 
 
 def test_weighted_modules_and_batch_consistency(gen):
-    """MultiScaleDTAK with weights: the batched call equals one call per example, and its
-    pairwise equals cdist_dtak with the same kernel."""
+    """MultiScaleDTAK with weights: the batched call equals one call per example, and the
+    retriever's pairwise scores of it (leave-one-out, examples-only threshold) equal cdist_dtak
+    with the same kernel."""
+    from torchgesture.retrieval import pairwise_dtak
+
     y, yl = _batch(gen, 4, 6, 3)
     w = torch.tensor([0.5, 2.0, 0.5], dtype=torch.float64)
     ms = MultiScaleDTAK(0.9, backend="torch", warp_weight=0.0, weights=w)
@@ -206,7 +209,7 @@ def test_weighted_modules_and_batch_consistency(gen):
     batched = ms(stream, starts, lengths, y, yl)
     single = torch.cat([ms(stream, starts, lengths, y[e:e + 1, :yl[e]]) for e in range(4)], -1)
     torch.testing.assert_close(batched, single)
-    torch.testing.assert_close(ms.pairwise(y, y, yl, yl), cdist_dtak(y, y, 0.9, yl, yl, warp_weight=0.0, weights=w))
+    torch.testing.assert_close(pairwise_dtak(ms, y, y, yl, yl), cdist_dtak(y, y, 0.9, yl, yl, warp_weight=0.0, weights=w))
     assert "weights=[0.50, 2.00, 0.50]" in repr(ms) and "weights" in dict(ms.named_buffers())
     assert MultiScaleDTAK(0.9).weights is None
     torch.testing.assert_close(DTAK(0.9, weights=w)(y, y, yl, yl), cdist_dtak(y, y, 0.9, yl, yl, weights=w))

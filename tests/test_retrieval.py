@@ -349,8 +349,13 @@ def test_consistency_weights_ignore_the_posture_the_examples_differ_in(tmp_path)
     best_weighted = best_threshold(weighted.candidates("search"), truth)[1]
     assert best_weighted.f >= 0.95 and best_weighted.f >= best_plain.f + 0.3, (best_plain, best_weighted)
     # the examples-only threshold and the leave-one-out scores live in the weighted kernel too
-    assert torch.allclose(weighted.loo_scores_, loo_scores(weighted.example_frames_, weighted.example_lengths_,
-                                                           weighted.aligner_))
+    from torchgesture.dtak import cdist_dtak
+
+    ex, el = weighted.example_frames_, weighted.example_lengths_
+    sim = cdist_dtak(ex, ex, weighted.sigma_, el, el, warp_weight=weighted.aligner_.warp_weight, weights=w)
+    off = sim[~torch.eye(len(el), dtype=torch.bool)].reshape(len(el), -1).double().sort(-1).values
+    assert off.shape == (5, 4)  # an even count: the median is the mean of the two middle scores
+    assert torch.allclose(weighted.loo_scores_, (off[:, 1] + off[:, 2]) / 2)
     with pytest.raises(ValueError, match="dim_weights must be one of"):
         GestureRetriever.default(dim_weights="fisher")
     from torchgesture.models.encoder import EncodedAligner, FrameEncoder

@@ -675,8 +675,7 @@ class DTAK(nn.Module):
 class MultiScaleDTAK(nn.Module):
     """:func:`multiscale_dtak` as a module:
     ``forward(stream, starts, lengths, examples, example_lengths=None)`` -> (S, L, E).
-    ``weights`` (a buffer, ``(D,)`` or None) are the per-dimension kernel weights; its
-    ``pairwise(x, y, x_lengths, y_lengths)`` is :func:`cdist_dtak` with the same kernel.
+    ``weights`` (a buffer, ``(D,)`` or None) are the per-dimension kernel weights.
 
     >>> m = MultiScaleDTAK(sigma=1.0)
     >>> m(torch.zeros(10, 3), torch.arange(4), torch.tensor([3, 5]), torch.zeros(2, 4, 3)).shape
@@ -695,11 +694,6 @@ class MultiScaleDTAK(nn.Module):
                 examples: torch.Tensor, example_lengths: torch.Tensor | None = None) -> torch.Tensor:
         return multiscale_dtak(stream, starts, lengths, examples, example_lengths, self.sigma,
                                backend=self.backend, warp_weight=self.warp_weight, weights=self.weights)
-
-    def pairwise(self, x: torch.Tensor, y: torch.Tensor, x_lengths: torch.Tensor | None = None,
-                 y_lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return cdist_dtak(x, y, self.sigma, x_lengths, y_lengths, backend=self.backend,
-                          warp_weight=self.warp_weight, weights=self.weights)
 
     def extra_repr(self) -> str:
         return _module_repr(self)

@@ -377,7 +377,8 @@ def pairwise_dtak(aligner: nn.Module, x: torch.Tensor, y: torch.Tensor, x_length
     """``(N, M)`` DTAK between padded sequences as ``aligner`` scores them: its own ``pairwise``
     when it has one (an aligner with its own frame space, e.g.
     :class:`~torchgesture.models.encoder.EncodedAligner`), else :func:`~torchgesture.dtak.cdist_dtak`
-    with its ``sigma``, ``backend`` and ``warp_weight``."""
+    with its ``sigma``, ``backend``, ``warp_weight`` and ``weights`` (the kernel of a
+    :class:`~torchgesture.dtak.MultiScaleDTAK`)."""
     if hasattr(aligner, "pairwise"):
         return aligner.pairwise(x, y, x_lengths, y_lengths)
     from .dtak import cdist_dtak
