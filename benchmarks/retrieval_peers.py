@@ -11,8 +11,9 @@ with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`
   prefilter, median DTAK with warp weight 0, σ = median rule, contrast: a segment closer to another
   gesture's examples is dropped, suppression); ``tg no contrast``: the same with ``contrast=False``;
   ``tg learned``: :func:`~torchgesture.models.encoder.learned_retriever` (``retrieve
-  --encoder-steps``: DTAK on the embeddings of a frame encoder trained at ``fit`` from the examples
-  against unlabelled windows of the streams);
+  --encoder-steps``: DTAK on the raw angles, without and with consistency weights, and on the
+  embeddings of two frame encoders trained at ``fit`` from the examples against unlabelled windows
+  of the streams);
 - ``MASS`` (STUMPY): on the corpus-z-normalised, unreduced stream at its own frame rate, each
   example ``(m_e, D)`` at its own length; ``stumpy.mass`` gives the z-normalised Euclidean distance
   profile of each dimension, combined as ``sqrt(mean_d d_d² / m_e)`` (the all-dimensions profile,
@@ -66,6 +67,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchgesture.evaluate import PRF, precision_recall_f
+from torchgesture.io._atomic import atomic_path
 from torchgesture.io.annotations import read_csv
 from torchgesture.io.spans import Span
 from torchgesture.models.encoder import DEFAULT_STEPS, learned_retriever
@@ -253,10 +255,19 @@ def peer_inputs(base: GestureRetriever, names: list[str]) -> tuple[dict, dict, l
     return streams, durations, examples
 
 
+#: how each torchgesture method of the tables is made: (factory, options); the variants use the default
+TG_FACTORIES = {"tg": (GestureRetriever.default, {"contrast": True}),
+                "tg no contrast": (GestureRetriever.default, {"contrast": False}),
+                "tg learned": (learned_retriever, {}),
+                **{m: (GestureRetriever.default, o) for m, o in TG_VARIANTS.items()}}
+
+
 def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
-               ablation: bool = True, tg_options: dict | None = None, variants: bool = True) -> dict:
+               ablation: bool = True, tg_options: dict | None = None, variants: bool = True,
+               only: tuple[str, ...] | None = None) -> dict:
     """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``
-    (``variants``: also the :data:`TG_VARIANTS`)."""
+    (``variants``: also the :data:`TG_VARIANTS`; ``only``: just these :data:`TG_FACTORIES` methods,
+    no peers, no ablation, to refresh a saved run)."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
     row = {"label": label, "prf": {}, "tune": {}, "time": {}, "n_candidates": {}}
@@ -266,8 +277,9 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         row["time"][method] = seconds
         row["n_candidates"][method] = sum(len(cands[n]) for n in names)
 
-    def run_tg(method, options, make=GestureRetriever.default):
-        """Fit ``make(**tg_options, **options)``, score with its own contrast setting."""
+    def run_tg(method):
+        """Fit ``make(**tg_options, **options)`` of ``TG_FACTORIES[method]``, score with its own contrast setting."""
+        make, options = TG_FACTORIES[method]
         t0 = time.perf_counter()
         r = make(**{**(tg_options or {}), **options}).fit(corpus, corpus / "examples.csv", label, region)
         scores = {n: r.score_session(n) for n in names}
@@ -275,9 +287,13 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         record(method, cands, {n: scores[n].duration for n in names}, time.perf_counter() - t0)
         return r, scores
 
-    run_tg("tg", {"contrast": True})
-    base, base_scores = run_tg("tg no contrast", {"contrast": False})
-    run_tg("tg learned", {}, learned_retriever)
+    if only is not None:
+        for method in only:
+            run_tg(method)
+        return row
+    run_tg("tg")
+    base, base_scores = run_tg("tg no contrast")
+    run_tg("tg learned")
 
     streams, durations, examples = peer_inputs(base, names)
     for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
@@ -285,8 +301,8 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         cands = {n: fn(n, label, streams[n][0].double().numpy(), streams[n][1], examples) for n in names}
         record(method, cands, durations, time.perf_counter() - t0)
 
-    for method, options in TG_VARIANTS.items() if variants else ():
-        run_tg(method, options)
+    for method in TG_VARIANTS if variants else ():
+        run_tg(method)
 
     row["peer_inputs"] = (streams, durations, examples)  # for the exclusion-zone sweep (popped by main)
     if ablation:
@@ -454,9 +470,7 @@ def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
         corpus = args.work / f"bandai-seed{seed}"
         if not (corpus / "truth.csv").exists():
             build_bandai_corpus(corpus, args.bandai_root, seed=seed)
-        stems = sorted(q.stem for q in corpus.glob("bandai_*.npz"))
-        tune = [n for n in stems if n.startswith("bandai_tune")]
-        search = [n for n in stems if n.startswith("bandai_search")]
+        tune, search = _bandai_split(corpus)
         rows = []
         for label in BANDAI_TARGETS:
             rows.append(run_target(corpus, label, "hands", tune, search, ablation=False, variants=False))
@@ -468,6 +482,33 @@ def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
 
 
 # ------------------------------------------------------------------ main
+
+
+def _bandai_split(corpus: Path) -> tuple[list[str], list[str]]:
+    """The tune and search sessions of a corpus built by ``build_bandai_corpus``."""
+    stems = sorted(q.stem for q in corpus.glob("bandai_*.npz"))
+    return [n for n in stems if n.startswith("bandai_tune")], [n for n in stems if n.startswith("bandai_search")]
+
+
+def refresh(args, saved: dict, methods: tuple[str, ...]) -> None:
+    """Rerun ``methods`` on every corpus of a saved full run and put their rows in place (the peers,
+    the ablation and the other methods keep their saved rows: they do not depend on ``methods``)."""
+    corpora = {name: (corpus, tune, search, dict(targets)) for name, _, corpus, tune, search, targets in _corpora(args)}
+    jobs = [(name, rows, *corpora[name]) for name, (_, rows) in saved["results"].items()]
+    for seed, rows in (saved.get("seeds") or {}).items():
+        if seed != 0:  # seed 0 is the "bandai" corpus, the same rows
+            corpus = args.work / f"bandai-seed{seed}"
+            jobs.append((f"bandai seed {seed}", rows, corpus, *_bandai_split(corpus), dict.fromkeys(BANDAI_TARGETS, "hands")))
+    for name, rows, corpus, tune, search, regions in jobs:
+        for row in rows:
+            new = run_target(corpus, row["label"], regions[row["label"]], tune, search, only=methods)
+            for key in ("prf", "tune", "time", "n_candidates"):
+                row[key].update(new[key])
+            print(f"{name} {row['label']}: " + ", ".join(f"{m} F {new['prf'][m].f:.2f} ({new['time'][m]:.0f} s)"
+                                                       for m in methods), file=sys.stderr, flush=True)
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    stamp = f"{datetime.date.today().isoformat()} (load average {load} at the end)"
+    saved["refreshed"] = {**saved.get("refreshed", {}), **dict.fromkeys(methods, stamp)}
 
 
 def _corpora(args) -> list[tuple[str, str, Path, list[str], list[str], list[tuple[str, str]]]]:
@@ -483,9 +524,7 @@ def _corpora(args) -> list[tuple[str, str, Path, list[str], list[str], list[tupl
                 continue
             if not (corpus / "truth.csv").exists():
                 build_bandai_corpus(corpus, args.bandai_root, seed=0)
-            stems = sorted(q.stem for q in corpus.glob("bandai_*.npz"))
-            tune = [n for n in stems if n.startswith("bandai_tune")]
-            search = [n for n in stems if n.startswith("bandai_search")]
+            tune, search = _bandai_split(corpus)
             targets = [(t, "hands") for t in (["wave_right"] if args.quick else BANDAI_TARGETS)]
             title = "Bandai-Namco"
         else:
@@ -535,12 +574,20 @@ def main(argv=None) -> None:
     p.add_argument("--no-write", action="store_true", help="print the tables only")
     p.add_argument("--from-cache", action="store_true",
                    help="rewrite the docs from the rows the last full (or --quick) run saved in --work, no scoring")
+    p.add_argument("--refresh", nargs="+", choices=list(TG_FACTORIES), metavar="METHOD",
+                   help="rerun only these torchgesture methods (e.g. 'tg learned' after changing it) on every corpus "
+                        "of the saved full run, keep the other rows, save, rewrite the docs")
     args = p.parse_args(argv)
     cache = args.work / ("peers_rows_quick.pkl" if args.quick else "peers_rows.pkl")
-    if args.from_cache:
+    if args.from_cache or args.refresh:
         with open(cache, "rb") as f:
             saved = pickle.load(f)
-        write_docs(saved["results"], saved["machine"], saved.get("sweep"), saved.get("seeds"))
+        if args.refresh:
+            refresh(args, saved, tuple(args.refresh))
+            with atomic_path(cache) as tmp, open(tmp, "wb") as f:
+                pickle.dump(saved, f)
+        write_docs(saved["results"], saved["machine"], saved.get("sweep"), saved.get("seeds"), saved.get("refreshed"),
+                   saved.get("date"))
         return
     args.work.mkdir(parents=True, exist_ok=True)
     import stumpy
@@ -549,6 +596,7 @@ def main(argv=None) -> None:
         stumpy.mass(np.arange(4.0), np.sin(np.arange(64.0)))  # compile numba now, not inside the first timing
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average {load}"
+    started = datetime.date.today().isoformat()
     print(f"{machine}; torch {torch.__version__}, stumpy {stumpy.__version__}\n", flush=True)
     results, sweep = {}, None
     for name, title, corpus, tune, search, targets in _corpora(args):
@@ -562,13 +610,13 @@ def main(argv=None) -> None:
             results[name] = (title, rows)
             if not (args.targets or args.tg_options):
                 with open(cache, "wb") as f:  # keep the rows so far: --from-cache rewrites the docs
-                    pickle.dump({"results": results, "machine": machine, "sweep": sweep}, f)
+                    pickle.dump({"results": results, "machine": machine, "date": started, "sweep": sweep}, f)
         if name == "bandai" and not args.quick:
             t0 = time.perf_counter()
             sweep = exclusion_sweep(rows, inputs, corpus, tune, search)
             print(f"exclusion sweep {sweep} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
             with open(cache, "wb") as f:
-                pickle.dump({"results": results, "machine": machine, "sweep": sweep}, f)
+                pickle.dump({"results": results, "machine": machine, "date": started, "sweep": sweep}, f)
         print(table(title, rows, E2E, ("MASS", "sDTW")) + "\n", flush=True)
         if not args.no_ablation:
             print(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) + "\n", flush=True)
@@ -576,11 +624,11 @@ def main(argv=None) -> None:
     if "bandai" in results and args.bandai_seeds and not (args.quick or args.targets or args.tg_options):
         seeds = {0: results["bandai"][1], **seed_rows(args, [k for k in args.bandai_seeds if k != 0])}
         with open(cache, "wb") as f:
-            pickle.dump({"results": results, "machine": machine, "sweep": sweep, "seeds": seeds}, f)
+            pickle.dump({"results": results, "machine": machine, "date": started, "sweep": sweep, "seeds": seeds}, f)
         print(seeds_table(seeds) + "\n", flush=True)
     if args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or len(results) < 2:
         return
-    write_docs(results, machine, sweep, seeds)
+    write_docs(results, machine, sweep, seeds, date=started)
 
 
 PROTOCOL = """\
@@ -597,11 +645,13 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   median DTAK, to another gesture's examples is dropped —, suppression).
   **tg no contrast**: the same with `contrast=False`.
 - **tg learned**: `torchgesture.models.encoder.learned_retriever()` (`retrieve --encoder-steps
-  60`): the same pipeline and contrast, but DTAK (σ = 0.5, warp weight 0) runs on the embeddings
-  of a small temporal convolution trained at `fit` for 60 steps (InfoNCE through soft DTAK) from
-  the target's examples against prefilter-passing windows of the unlabelled tune and search
-  streams away from the examples, with the other gestures' examples as hard negatives; no
-  annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
+  60`): the same pipeline without contrast, scoring a segment by the mean of four DTAK (warp
+  weight 0): on the raw angles, on the raw angles with the examples' consistency weights per
+  dimension (each σ by the median rule on its frames), and on the embeddings (σ = 0.5) of two
+  small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
+  weighted frames of the target's examples against prefilter-passing windows of the unlabelled
+  tune and search streams away from the examples, with the other gestures' examples as hard
+  negatives; no annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
 - **MASS** (STUMPY `stumpy.mass`): the corpus-z-normalised, *unreduced* stream at its own frame
   rate; each example at its own length `m_e`. The per-dimension z-normalised distance profiles are
   combined as `sqrt(mean_d d_d² / m_e)` (= `sqrt(2 (1 − mean_d ρ_d))`, ρ the Pearson correlation
@@ -680,7 +730,8 @@ def _reading(results: dict) -> str:
   step penalises that, and so does a warp weight below 1 (docs/dtak.md). Given torchgesture's own
   segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
 - **Learned frame spaces** (`tg learned`, `retrieve --encoder-steps 60`: the mean of DTAK on the raw
-  angles and on the embeddings of two frame encoders trained from the examples, contrast off) score
+  angles, unweighted and weighted, and on the embeddings of two frame encoders trained from the
+  examples, contrast off) score
   {mean['tg learned']:.3f} on Bandai-Namco (tune CV F {tune['tg learned']:.3f}) and {smean['tg learned']:.3f} on the synthetic corpus
   (tune CV F {stune['tg learned']:.3f}); bye / byebye / guide {f('bye', 'tg learned')} / {f('byebye', 'tg learned')} / {f('guide', 'tg learned')}.
   Its settings were chosen on the Bandai-Namco corpora of seeds 1–5; seed 0 and the seeds of
@@ -748,14 +799,24 @@ over the seeds.
 {seeds_table(seeds)}"""
 
 
-def write_docs(results: dict, machine: str, sweep: dict | None = None, seeds: dict | None = None) -> None:
-    """``docs/results-peers.md`` (everything) and the ``peers`` section of ``docs/results.md``."""
+def _refreshed_text(refreshed: dict[str, str] | None) -> str:
+    if not refreshed:
+        return ""
+    return "\n" + "\n".join(f"The rows of `{m}` were rerun alone (`--refresh`) on {when}, so its timings are not "
+                             f"comparable with the other methods'; every other row is from the full run."
+                             for m, when in refreshed.items())
+
+
+def write_docs(results: dict, machine: str, sweep: dict | None = None, seeds: dict | None = None,
+               refreshed: dict[str, str] | None = None, date: str | None = None) -> None:
+    """``docs/results-peers.md`` (everything) and the ``peers`` section of ``docs/results.md``
+    (``refreshed``: {method: when its rows were rerun by ``--refresh``}; ``date``: of the full run,
+    default today)."""
     from benchmarks._results import write_section
-    from torchgesture.io._atomic import atomic_path
 
     bandai = results.get("bandai", ("", []))[1]
     met, words = verdict(bandai, seeds)
-    today = datetime.date.today().isoformat()
+    today = date or datetime.date.today().isoformat()
     e2e = "\n\n".join(table(title, rows, E2E, ("MASS", "sDTW")) for title, rows in results.values())
     abl = "\n\n".join(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) for title, rows in results.values())
     totals = "\n".join(f"- {title}: " + ", ".join(f"{m} {sum(r['time'][m] for r in rows):.0f} s"
@@ -765,7 +826,7 @@ def write_docs(results: dict, machine: str, sweep: dict | None = None, seeds: di
 
 Generated by `python benchmarks/retrieval_peers.py` on {today} ({machine} at the start: a shared
 machine, the other engineers' jobs ran alongside, so wall times are inflated and noisy). Do not edit
-by hand: rerun the script (`--quick` for one target per corpus, no files written).
+by hand: rerun the script (`--quick` for one target per corpus, no files written).{_refreshed_text(refreshed)}
 
 ## Verdict
 

@@ -84,6 +84,10 @@ def test_learned_encoder(corpus, tmp_path, capsys):
     assert "learned encoder (3 steps)" in line and "contrast off" in line
     record = json.loads((tmp_path / "enc.json").read_text())
     assert record["encoder_steps"] == 3 and record["contrast"] is False
+    assert len(record["dim_weights"]) == 3  # the learned retriever weighs the dimensions by default
+    assert retrieve(corpus, tmp_path / "enc0.csv", "--encoder-steps", "3", "--dim-weights", "none", "--threshold",
+                    "0.5", "--sessions", "synth_002", "--summary", str(tmp_path / "enc0.json")) == 0
+    assert json.loads((tmp_path / "enc0.json").read_text())["dim_weights"] is None
     assert retrieve(corpus, tmp_path / "enc2.csv", "--encoder-steps", "2", "--sigma", "0.3", "--contrast",
                     "--threshold", "0.5", "--sessions", "synth_002") == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]

@@ -304,7 +304,8 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
     from torchgesture.retrieval import GestureRetriever
 
     corpus, examples = nod_corpus
-    r = learned_retriever(steps=4)
+    assert learned_retriever(steps=4).dim_weights == "consistency"  # the default (next test); here unweighted
+    r = learned_retriever(steps=4, dim_weights=None)
     assert isinstance(r.aligner, LearnedAligner) and r.contrast is False and r.sigma_rule == "median"
     assert r.aligner.warp_weight == GestureRetriever.default().aligner.warp_weight
     with pytest.raises(RuntimeError, match="replaces it"):
@@ -337,16 +338,21 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
 
 
 def test_learned_aligner_with_dimension_weights(nod_corpus):
-    """dim_weights reach every part: the raw kernel is weighted, and each encoder learns from and
-    encodes the frames scaled by sqrt(weight)."""
+    """dim_weights reach every part: the raw share is split between the unweighted and the weighted
+    kernel (each with its own width), and each encoder learns from and encodes the frames scaled by
+    sqrt(weight); keep_unweighted=False leaves the weighted raw kernel alone."""
     from torchgesture.retrieval import GestureRetriever
 
     corpus, examples = nod_corpus
     r = learned_retriever(steps=3, dim_weights="consistency").fit(corpus, examples, "nod", "head")
     weighted = GestureRetriever.default(dim_weights="consistency").fit(corpus, examples, "nod", "head")
-    raw, e0, e1 = r.aligner_.parts
+    plain = GestureRetriever.default().fit(corpus, examples, "nod", "head")
+    assert r.aligner_.weights == [0.25, 0.25, 0.25, 0.25]
+    unweighted, raw, e0, e1 = r.aligner_.parts
+    assert unweighted.weights is None and unweighted.sigma == plain.sigma_  # the width of the plain frames
     assert torch.equal(raw.weights, r.dim_weights_) and torch.equal(r.dim_weights_, weighted.dim_weights_)
     assert raw.sigma == weighted.sigma_ and r.aligner.weights is None  # the width of the weighted frames
+    assert weighted.sigma_ != plain.sigma_
     scale = r.dim_weights_.sqrt().float()
     streams, windows = negative_windows(r)
     for part, seed in ((e0, 0), (e1, 1)):
@@ -358,6 +364,11 @@ def test_learned_aligner_with_dimension_weights(nod_corpus):
         torch.testing.assert_close(part.encode(x), ref.eval()(x * scale.double()).double())
     with pytest.raises(ValueError, match=r"input_scale must have shape \(3,\)"):
         EncodedAligner(e0.encoder, input_scale=torch.ones(2))
+    alone = learned_retriever(steps=3, dim_weights="consistency", encoder_options={"keep_unweighted": False})
+    assert repr(alone.aligner).endswith("keep_unweighted=False)")
+    alone.fit(corpus, examples, "nod", "head")
+    assert alone.aligner_.weights == [0.5, 0.25, 0.25] and torch.equal(alone.aligner_.parts[0].weights, r.dim_weights_)
+    torch.testing.assert_close(alone.aligner_.parts[1].encoder.state_dict(), e0.encoder.state_dict())
 
 
 def test_learned_aligner_one_encoder_alone(nod_corpus):

@@ -131,3 +131,27 @@ def test_dim_weights_benchmark_table_and_a_real_run(tmp_path):
     out, plain = dw.tg_rows(corpus, "shake", "head", ["synth_002"], ["synth_001"])
     assert set(out) == set(dw.TG) and plain.dim_weights_ is None
     assert all(0.0 <= f <= 1.0 for pair in out.values() for f in pair)
+
+
+def test_refresh_reruns_only_the_named_method(rp, tmp_path):
+    """--refresh: the named method's rows are recomputed (equal to a direct run), the others kept."""
+    import argparse
+
+    from torchgesture.datasets.synthetic import make_corpus
+
+    args = argparse.Namespace(work=tmp_path, corpora=["synthetic"], minutes=6.0, seed=0, quick=False, targets=["shake"],
+                              bandai_root=str(tmp_path / "absent"))
+    corpus = tmp_path / "synthetic-6min-seed0"
+    make_corpus(corpus, minutes=6, seed=0)  # 002 tune, 003 search
+    saved = {"results": {"synthetic": ("synthetic", _rows({"tg": 0.1, "MASS": 0.2}, labels=("shake",)))}}
+    for row in saved["results"]["synthetic"][1]:
+        row.update(time={"tg": 9.0, "MASS": 1.0}, n_candidates={"tg": 1, "MASS": 1})
+    rp.refresh(args, saved, ("tg",))
+    row = saved["results"]["synthetic"][1][0]
+    _, _, _, tune, search, targets = rp._corpora(args)[0]
+    assert targets == [("shake", "head")] and tune and search
+    direct = rp.run_target(corpus, "shake", "head", tune, search, only=("tg",))
+    assert row["prf"]["tg"] == direct["prf"]["tg"] and row["prf"]["tg"].f != 0.1
+    assert row["prf"]["MASS"].f == 0.2 and row["time"]["MASS"] == 1.0 and "tg no contrast" not in row["prf"]
+    assert list(saved["refreshed"]) == ["tg"]
+    assert "rows of `tg` were rerun alone" in rp._refreshed_text(saved["refreshed"])

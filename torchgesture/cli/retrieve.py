@@ -50,16 +50,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--encoder-steps", type=positive_int, default=None, metavar="N",
                         help="learn frame spaces first: train two frame encoders for N steps each from the "
                              "examples against unlabelled windows of the corpus, and score by the mean of DTAK on "
-                             "the raw angles and on their embeddings (e.g. 60; contrast then defaults to off; "
-                             "docs/learned-retrieval.md)")
+                             "the raw angles and on their embeddings (e.g. 60; contrast then defaults to off and "
+                             "--dim-weights to consistency; docs/learned-retrieval.md)")
     parser.add_argument("--velocity", action="store_true",
                         help="append the angles' velocities to them as features (finds velocity bursts on a "
                              "drifting posture; off by default, see docs/retrieval.md)")
-    parser.add_argument("--dim-weights", choices=("none", "consistency"), default="none",
+    parser.add_argument("--dim-weights", choices=("none", "consistency"), default=None,
                         help="weigh each dimension in the DTAK frame kernel: consistency = by how much of its "
                              "variance in the examples is motion rather than posture differences between them "
                              "(raised the search F on real and synthetic corpora, docs/retrieval.md); "
-                             "default none")
+                             "default none, and consistency with --encoder-steps")
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
@@ -128,8 +128,9 @@ def run(args) -> int:
         if missing:
             raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
                               f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
-    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity,
-               "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
+    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity}
+    if args.dim_weights is not None:  # else each retriever's default
+        options["dim_weights"] = None if args.dim_weights == "none" else args.dim_weights
     if args.warp_weight is not None:
         options["warp_weight"] = args.warp_weight
     if args.contrast is not None:

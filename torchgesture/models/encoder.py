@@ -634,6 +634,11 @@ class LearnedAligner(nn.Module):
         weights: ``(D,)`` dimension weights (None: unweighted; the retriever's ``dim_weights``
             sets them at fit): the raw-angle kernel's, and the encoders learn from and encode
             frames scaled by their square root (:attr:`EncodedAligner.input_scale`).
+        keep_unweighted: with ``weights``, split the raw share equally between the raw DTAK
+            with the weights and without them (its σ from the retriever's ``sigma_rule`` on the
+            unweighted examples); the unweighted kernel keeps the dimensions the weights shrink,
+            and the pair measured better than the weighted kernel alone
+            (``docs/learned-retrieval.md``). ``False``: the weighted raw DTAK alone.
         encoder_sigma: the kernel width on the unit-sphere embeddings.
         warp_weight: DTAK's warping-step weight (the retriever's default, 0).
         seed: the first training seed (same seeds, same encoders).
@@ -646,7 +651,8 @@ class LearnedAligner(nn.Module):
 
     def __init__(self, steps: int = DEFAULT_STEPS, n_encoders: int = 2, raw_weight: float = 0.5, sigma: float = 1.0,
                  encoder_sigma: float = DEFAULT_SIGMA, warp_weight: float = 0.0, seed: int = 0,
-                 backend: str = "auto", weights: torch.Tensor | None = None, **train_options):
+                 backend: str = "auto", weights: torch.Tensor | None = None, keep_unweighted: bool = True,
+                 **train_options):
         super().__init__()
         for name, value in (("steps", steps), ("n_encoders", n_encoders)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -659,6 +665,7 @@ class LearnedAligner(nn.Module):
         self.steps, self.n_encoders, self.raw_weight = steps, n_encoders, float(raw_weight)
         self.sigma, self.encoder_sigma = float(sigma), float(encoder_sigma)
         self.seed, self.backend, self.weights = seed, backend, weights
+        self.keep_unweighted = bool(keep_unweighted)
         self.warp_weight = _check_warp(warp_weight)
         self.train_options = train_options
 
@@ -688,9 +695,21 @@ class LearnedAligner(nn.Module):
             encoded[-1].history = module.history
         if self.raw_weight == 0 and len(encoded) == 1:
             return encoded[0]
-        parts = [MultiScaleDTAK(self.sigma, self.backend, self.warp_weight, self.weights)] if self.raw_weight else []
-        weights = ([self.raw_weight] if self.raw_weight else []) + [(1 - self.raw_weight) / len(encoded)] * len(encoded)
-        return AlignerEnsemble(parts + encoded, weights)
+        raw = [MultiScaleDTAK(self.sigma, self.backend, self.warp_weight, self.weights)] if self.raw_weight else []
+        if raw and self.weights is not None and self.keep_unweighted:
+            raw.insert(0, MultiScaleDTAK(self._unweighted_sigma(retriever), self.backend, self.warp_weight))
+        weights = [self.raw_weight / len(raw)] * len(raw) + [(1 - self.raw_weight) / len(encoded)] * len(encoded)
+        return AlignerEnsemble(raw + encoded, weights)
+
+    def _unweighted_sigma(self, retriever) -> float:
+        """The unweighted raw kernel's σ: the retriever's rule on the unweighted examples (the
+        weighted one was measured on the weighted frames), or the σ given."""
+        from ..dtak import adaptive_sigma
+
+        if retriever.sigma_rule is None:
+            return self.sigma
+        return adaptive_sigma(retriever.example_frames_, retriever.example_lengths_, rule=retriever.sigma_rule,
+                              factor=retriever.sigma_factor)
 
     def forward(self, *args, **kwargs):
         raise RuntimeError("LearnedAligner scores nothing itself: GestureRetriever.fit replaces it by the trained "
@@ -698,24 +717,34 @@ class LearnedAligner(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"steps={self.steps}, n_encoders={self.n_encoders}, raw_weight={self.raw_weight:g}, "
-                f"encoder_sigma={self.encoder_sigma:g}, warp_weight={self.warp_weight:g}, seed={self.seed}")
+                f"encoder_sigma={self.encoder_sigma:g}, warp_weight={self.warp_weight:g}, seed={self.seed}"
+                + ("" if self.keep_unweighted else ", keep_unweighted=False"))
 
 
 def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int = 2, raw_weight: float = 0.5,
-                      contrast: bool = False, encoder_options: dict | None = None, **options):
+                      contrast: bool = False, encoder_options: dict | None = None,
+                      dim_weights: str | None = "consistency", **options):
     """:meth:`GestureRetriever.default(**options) <torchgesture.retrieval.GestureRetriever.default>`
     with a :class:`LearnedAligner` (its warp weight; the raw-angle σ still from the ``sigma`` rule)
     in the aligner slot; ``encoder_options`` go to the :class:`LearnedAligner` (``encoder_sigma``,
-    and :func:`train_encoder`'s ``dim``, ``gamma``, ...). Contrast is off by default: the contrast
-    gestures' examples already serve as hard negatives in training, and rejecting by them lowered
-    the search F on the development corpora (``docs/learned-retrieval.md``).
+    ``keep_unweighted``, and :func:`train_encoder`'s ``dim``, ``gamma``, ...).
 
-    >>> learned_retriever(steps=30).aligner
-    LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0)
+    Two defaults differ from the plain retriever's, both chosen on the development corpora and
+    confirmed on held-out ones (``docs/learned-retrieval.md``):
+
+    - contrast is off: the contrast gestures' examples already serve as hard negatives in
+      training, and rejecting by them lowered the search F;
+    - ``dim_weights="consistency"``: the encoders learn from frames weighted by the dimensions'
+      consistency in the examples, and the raw share is split between the weighted and the
+      unweighted kernel (``None``: every part unweighted, the retriever of sessions 4–7).
+
+    >>> r = learned_retriever(steps=30)
+    >>> r.aligner, r.dim_weights
+    (LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0), 'consistency')
     """
     from ..retrieval import GestureRetriever
 
-    retriever = GestureRetriever.default(contrast=contrast, **options)
+    retriever = GestureRetriever.default(contrast=contrast, dim_weights=dim_weights, **options)
     retriever.aligner = LearnedAligner(steps, n_encoders, raw_weight, sigma=retriever.aligner.sigma,
                                        warp_weight=retriever.aligner.warp_weight, seed=seed,
                                        backend=retriever.aligner.backend, **(encoder_options or {}))
