@@ -74,9 +74,7 @@ def bandai(seeds: list[int], work: Path, root: str, peers: bool) -> dict[int, li
         corpus = work / f"bandai-seed{seed}"
         if not (corpus / "truth.csv").exists():
             build_bandai_corpus(corpus, root, seed=seed)
-        stems = sorted(q.stem for q in corpus.glob("bandai_*.npz"))
-        tune = [n for n in stems if n.startswith("bandai_tune")]
-        search = [n for n in stems if n.startswith("bandai_search")]
+        tune, search = rp._bandai_split(corpus)
         rows = []
         for label in rp.BANDAI_TARGETS:
             t0 = time.perf_counter()

@@ -753,11 +753,8 @@ class GestureRetriever(nn.Module):
             self.aligner_.weights = self.dim_weights_
             kernel_frames = self.example_frames_.double() * self.dim_weights_.sqrt()  # the frames the kernel sees
         if self.sigma_rule is not None:
-            from .dtak import adaptive_sigma
-
             try:
-                self.aligner_.sigma = adaptive_sigma(kernel_frames, self.example_lengths_, rule=self.sigma_rule,
-                                                     factor=self.sigma_factor)
+                self.aligner_.sigma = self._rule_sigma(kernel_frames)
             except ValueError as err:
                 raise FormatError(where, f"cannot derive sigma from the {label!r} examples ({region}): {err}") from None
         learn = getattr(self.aligner_, "fit_retriever", None)
@@ -771,6 +768,13 @@ class GestureRetriever(nn.Module):
             self.loo_scores_ = torch.zeros(0, dtype=torch.float64)
             self.default_threshold_ = math.nan
         return self
+
+    def _rule_sigma(self, frames: torch.Tensor) -> float:
+        """``sigma_rule``'s kernel width (times ``sigma_factor``) on padded example ``frames``
+        ``(E, L, D)`` of the fitted examples' lengths."""
+        from .dtak import adaptive_sigma
+
+        return adaptive_sigma(frames, self.example_lengths_, rule=self.sigma_rule, factor=self.sigma_factor)
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "label_"):

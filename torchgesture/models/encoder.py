@@ -704,12 +704,7 @@ class LearnedAligner(nn.Module):
     def _unweighted_sigma(self, retriever) -> float:
         """The unweighted raw kernel's σ: the retriever's rule on the unweighted examples (the
         weighted one was measured on the weighted frames), or the σ given."""
-        from ..dtak import adaptive_sigma
-
-        if retriever.sigma_rule is None:
-            return self.sigma
-        return adaptive_sigma(retriever.example_frames_, retriever.example_lengths_, rule=retriever.sigma_rule,
-                              factor=retriever.sigma_factor)
+        return self.sigma if retriever.sigma_rule is None else retriever._rule_sigma(retriever.example_frames_)
 
     def forward(self, *args, **kwargs):
         raise RuntimeError("LearnedAligner scores nothing itself: GestureRetriever.fit replaces it by the trained "
