@@ -13,7 +13,8 @@ with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`
   ``tg learned``: :func:`~torchgesture.models.encoder.learned_retriever` (``retrieve
   --encoder-steps``: DTAK on the raw angles, without and with consistency weights, and on the
   embeddings of two frame encoders trained at ``fit`` from the examples against unlabelled windows
-  of the streams);
+  of the streams); ``tg learned seed 2`` / ``seed 4``: the same with the encoders trained from
+  other seeds (:data:`TRAINING_SEEDS`), to show how much of its margin is one draw;
 - ``MASS`` (STUMPY): on the corpus-z-normalised, unreduced stream at its own frame rate, each
   example ``(m_e, D)`` at its own length; ``stumpy.mass`` gives the z-normalised Euclidean distance
   profile of each dimension, combined as ``sqrt(mean_d d_d² / m_e)`` (the all-dimensions profile,
@@ -89,6 +90,9 @@ E2E = ("tg", "tg no contrast", "tg learned", "MASS", "sDTW")
 TG_METHODS = ("tg", "tg learned")
 PEERS = ("MASS", "sDTW")
 ABLATION = ("tg no contrast", "MASS-seg", "DTW-seg")
+#: the learned retriever again with other training seeds (``learned_retriever(seed=k)`` trains its
+#: encoders from seeds k and k + 1; the default is 0): how much of its margin is one draw's luck
+TRAINING_SEEDS = {"tg learned seed 2": {"seed": 2}, "tg learned seed 4": {"seed": 4}}
 #: exclusion zone of the peers' suppression, as a fraction of the median example length
 EXCLUSION = 0.5
 #: retriever variants tried to widen the margin (issue step 3), tg's other options at their defaults
@@ -259,15 +263,16 @@ def peer_inputs(base: GestureRetriever, names: list[str]) -> tuple[dict, dict, l
 TG_FACTORIES = {"tg": (GestureRetriever.default, {"contrast": True}),
                 "tg no contrast": (GestureRetriever.default, {"contrast": False}),
                 "tg learned": (learned_retriever, {}),
+                **{m: (learned_retriever, o) for m, o in TRAINING_SEEDS.items()},
                 **{m: (GestureRetriever.default, o) for m, o in TG_VARIANTS.items()}}
 
 
 def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
                ablation: bool = True, tg_options: dict | None = None, variants: bool = True,
-               only: tuple[str, ...] | None = None) -> dict:
+               only: tuple[str, ...] | None = None, training_seeds: bool = True) -> dict:
     """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``
-    (``variants``: also the :data:`TG_VARIANTS`; ``only``: just these :data:`TG_FACTORIES` methods,
-    no peers, no ablation, to refresh a saved run)."""
+    (``variants``: also the :data:`TG_VARIANTS`; ``training_seeds``: also the :data:`TRAINING_SEEDS`;
+    ``only``: just these :data:`TG_FACTORIES` methods, no peers, no ablation, to refresh a saved run)."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
     row = {"label": label, "prf": {}, "tune": {}, "time": {}, "n_candidates": {}}
@@ -293,7 +298,8 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         return row
     run_tg("tg")
     base, base_scores = run_tg("tg no contrast")
-    run_tg("tg learned")
+    for method in ("tg learned", *(TRAINING_SEEDS if training_seeds else ())):
+        run_tg(method)
 
     streams, durations, examples = peer_inputs(base, names)
     for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
@@ -409,14 +415,41 @@ def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> t
         return met, f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1). {one}"
     margins = {m: np.array([_margin(rows, m) for rows in seeds.values()]) for m in TG_METHODS}
     best = max(TG_METHODS, key=lambda m: margins[m].mean())
-    met = bool(margins[best].mean() >= 0.1)
+    draws = _training_seed_margins(seeds)
+    # the learned retriever meets the goal only if it does so on average over its training draws too
+    met = bool(margins[best].mean() >= 0.1 and (best != "tg learned" or not draws or np.mean(list(draws.values())) >= 0.1))
     n = len(seeds)
     parts = [f"{m} {margins[m].mean():+.3f} (≥ +0.1 on {int((margins[m] >= 0.1).sum())} of {n} seeds)"
              for m in TG_METHODS]
     return met, (f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1 over the better peer). Over {n} Bandai-Namco "
                  f"corpora (seeds {_seed_names(seeds)}: other example draws and other streams from the same clips) "
                  f"the mean margin of the mean search F over the better end-to-end peer is " + "; ".join(parts)
-                 + f" ([across corpus seeds](results-peers.md#across-corpus-seeds)). {one}")
+                 + f" ([across corpus seeds](results-peers.md#across-corpus-seeds)).{_draws_text(draws)} {one}")
+
+
+def _training_seed_methods(seeds: dict[int, list[dict]] | None) -> list[str]:
+    """``tg learned`` and those of :data:`TRAINING_SEEDS` that every row of ``seeds`` holds (older
+    saved runs have none)."""
+    rows = [r for rs in (seeds or {}).values() for r in rs]
+    present = [m for m in TRAINING_SEEDS if rows and all(m in r["prf"] for r in rows)]
+    return ["tg learned", *present] if present else []
+
+
+def _training_seed_margins(seeds: dict[int, list[dict]] | None) -> dict[str, float]:
+    """Mean margin over the corpus seeds of the learned retriever per training seed."""
+    return {m: float(np.mean([_margin(rows, m) for rows in seeds.values()])) for m in _training_seed_methods(seeds)}
+
+
+def _draws_text(draws: dict[str, float]) -> str:
+    if not draws:
+        return ""
+    others = [m for m in draws if m != "tg learned"]
+    calls = " and ".join(f"`learned_retriever(seed={TRAINING_SEEDS[m]['seed']})`" for m in others)
+    return (f" The learned retriever's encoders start from random weights: trained from the seeds of "
+            f"{calls} instead of the default's, its mean margin is "
+            + " and ".join(f"{draws[m]:+.3f}" for m in others)
+            + f", so {np.mean(list(draws.values())):+.3f} over the {len(draws)} draws "
+              f"([training seeds](results-peers.md#training-seeds-of-the-learned-retriever)).")
 
 
 def _seed_names(seeds) -> str:
@@ -602,7 +635,8 @@ def main(argv=None) -> None:
     for name, title, corpus, tune, search, targets in _corpora(args):
         rows, inputs = [], {}
         for label, region in targets:
-            rows.append(run_target(corpus, label, region, tune, search, not args.no_ablation, args.tg_options))
+            rows.append(run_target(corpus, label, region, tune, search, not args.no_ablation, args.tg_options,
+                                   training_seeds=not args.quick))
             r = rows[-1]
             inputs[label] = r.pop("peer_inputs")
             print(f"{name} {label}: " + ", ".join(f"{m} F {v.f:.2f} ({r['time'][m]:.0f} s)"
@@ -652,6 +686,9 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   weighted frames of the target's examples against prefilter-passing windows of the unlabelled
   tune and search streams away from the examples, with the other gestures' examples as hard
   negatives; no annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
+  **tg learned seed 2**, **seed 4**: the same with `learned_retriever(seed=2)` and `seed=4` (its
+  encoders trained from other random initial weights; [training
+  seeds](#training-seeds-of-the-learned-retriever)).
 - **MASS** (STUMPY `stumpy.mass`): the corpus-z-normalised, *unreduced* stream at its own frame
   rate; each example at its own length `m_e`. The per-dimension z-normalised distance profiles are
   combined as `sqrt(mean_d d_d² / m_e)` (= `sqrt(2 (1 − mean_d ρ_d))`, ρ the Pearson correlation
@@ -799,6 +836,41 @@ over the seeds.
 {seeds_table(seeds)}"""
 
 
+def _training_seeds_text(results: dict, seeds: dict[int, list[dict]] | None) -> str:
+    """The page's section on the learned retriever's training seeds ("" without their rows)."""
+    methods = _training_seed_methods(seeds)
+    if not methods or len(seeds) < 2:
+        return ""
+    name = {m: "0 (default)" if m == "tg learned" else str(TRAINING_SEEDS[m]["seed"]) for m in methods}
+    out = ["| corpus seed | " + " | ".join(f"margin, training seed {name[m]}" for m in methods) + " | mean |",
+           "|---|" + "---:|" * (len(methods) + 1)]
+    for seed, rows in sorted(seeds.items()):
+        margins = [_margin(rows, t) for t in methods]
+        out.append(f"| {seed} | " + " | ".join(f"{x:+.3f}" for x in margins) + f" | {np.mean(margins):+.3f} |")
+    means = [float(np.mean([_margin(rows, t) for rows in seeds.values()])) for t in methods]
+    out.append("| **mean** | " + " | ".join(f"**{x:+.3f}**" for x in means) + f" | **{np.mean(means):+.3f}** |")
+    out += ["", "| target | " + " | ".join(f"F, training seed {name[m]}" for m in methods) + " | F sDTW |",
+            "|---|" + "---:|" * (len(methods) + 1)]
+    labels = [r["label"] for r in next(iter(seeds.values()))]
+    for i, label in enumerate(labels):
+        out.append(f"| {label} | " + " | ".join(
+            f"{np.mean([rows[i]['prf'][m].f for rows in seeds.values()]):.2f}" for m in methods + ["sDTW"]) + " |")
+    other_corpora = "".join(
+        f"\n\nOn the {title} corpus the mean search F is " + ", ".join(f"{_mean(rows, m):.3f}" for m in methods)
+        + f" for the training seeds {', '.join(name[m] for m in methods)}."
+        for key, (title, rows) in results.items()
+        if key != "bandai" and all(m in r["prf"] for r in rows for m in methods))
+    return f"""## Training seeds of the learned retriever
+
+`tg learned` trains two frame encoders from random initial weights (`learned_retriever(seed=k)`
+uses the seeds k and k + 1; the default is 0). The same protocol with the encoders of other
+training seeds shows how much of its margin over the better peer is the luck of one draw; the
+retriever's settings were chosen on the corpora of seeds 1–5 with the default draw, and no seed
+is chosen from this table.
+
+{chr(10).join(out)}{other_corpora}"""
+
+
 def _refreshed_text(refreshed: dict[str, str] | None) -> str:
     if not refreshed:
         return ""
@@ -872,6 +944,8 @@ appended to the angles as features, z-normalised with them (`velocity=True`). Ev
 {_sweep_text(results, sweep)}
 
 {_seeds_text(seeds)}
+
+{_training_seeds_text(results, seeds)}
 
 ## Timings (wall seconds, summed over the targets)
 
