@@ -417,7 +417,8 @@ def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> t
     best = max(TG_METHODS, key=lambda m: margins[m].mean())
     draws = _training_seed_margins(seeds)
     # the learned retriever meets the goal only if it does so on average over its training draws too
-    met = bool(margins[best].mean() >= 0.1 and (best != "tg learned" or not draws or np.mean(list(draws.values())) >= 0.1))
+    over_draws = best != "tg learned" or not draws or np.mean(list(draws.values())) >= 0.1
+    met = bool(margins[best].mean() >= 0.1 and over_draws)
     n = len(seeds)
     parts = [f"{m} {margins[m].mean():+.3f} (≥ +0.1 on {int((margins[m] >= 0.1).sum())} of {n} seeds)"
              for m in TG_METHODS]
@@ -847,7 +848,7 @@ def _training_seeds_text(results: dict, seeds: dict[int, list[dict]] | None) -> 
     for seed, rows in sorted(seeds.items()):
         margins = [_margin(rows, t) for t in methods]
         out.append(f"| {seed} | " + " | ".join(f"{x:+.3f}" for x in margins) + f" | {np.mean(margins):+.3f} |")
-    means = [float(np.mean([_margin(rows, t) for rows in seeds.values()])) for t in methods]
+    means = list(_training_seed_margins(seeds).values())
     out.append("| **mean** | " + " | ".join(f"**{x:+.3f}**" for x in means) + f" | **{np.mean(means):+.3f}** |")
     out += ["", "| target | " + " | ".join(f"F, training seed {name[m]}" for m in methods) + " | F sDTW |",
             "|---|" + "---:|" * (len(methods) + 1)]
