@@ -481,3 +481,20 @@ def test_has_region_reads_a_session_once(tmp_path, monkeypatch):
     assert reads == ["a", "b"]
     with pytest.raises(RuntimeError, match="not fitted"):
         GestureRetriever.default().has_region("a")
+
+
+def test_feature_names_follow_the_features(tmp_path):
+    """feature_names() names every dimension the retriever compares, velocities included, in the
+    order of its prefilter's classifiers."""
+    from torchgesture.datasets.synthetic import make_corpus
+
+    make_corpus(tmp_path / "c", minutes=2, seed=0)
+    c = tmp_path / "c"
+    plain = GestureRetriever.default().fit(c, c / "examples.csv", "so_what", "hands")
+    assert len(plain.feature_names()) == 12 == plain.prefilter_.n_features_in_
+    assert plain.feature_names()[:3] == ["l_upperarm_yaw", "l_upperarm_pitch", "l_upperarm_roll"]
+    fast = GestureRetriever.default(velocity=True).fit(c, c / "examples.csv", "shake", "head")
+    assert fast.feature_names() == ["yaw", "pitch", "roll", "d_yaw", "d_pitch", "d_roll"]
+    assert fast.prefilter_.n_features_in_ == 6
+    with pytest.raises(RuntimeError, match="fit"):
+        GestureRetriever.default().feature_names()

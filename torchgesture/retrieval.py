@@ -43,7 +43,7 @@ from ._runtime import torch_threads
 from .errors import FormatError
 from .evaluate import PRF, pr_curve, precision_recall_f
 from .features import ZNorm, _unwrap_degrees
-from .io.session import REGION_DIMS, Corpus, Session
+from .io.session import HANDS_CHANNELS, HEAD_CHANNELS, REGION_DIMS, Corpus, Session
 from .io.spans import Span
 from .reduce import Reduction, TemporalReducer, original_span, reduce_span
 from .segment import MultiScaleSegmenter, Segmentation
@@ -594,6 +594,22 @@ class GestureRetriever(nn.Module):
         return cls.default(**options)
 
     # ------------------------------------------------------------------ data
+
+    def feature_names(self) -> list[str]:
+        """Names of the frame dimensions the fitted retriever compares (the prefilter's and the
+        dimension weights' order): the region's channels, then ``d_<channel>`` for their
+        velocities when ``velocity`` is set.
+
+        >>> from torchgesture.datasets.synthetic import make_corpus
+        >>> corpus = getfixture("tmp_path") / "c"
+        >>> _ = make_corpus(corpus, minutes=2, seed=0)
+        >>> r = GestureRetriever.default(velocity=True).fit(corpus, corpus / "examples.csv", "shake", "head")
+        >>> r.feature_names()
+        ['yaw', 'pitch', 'roll', 'd_yaw', 'd_pitch', 'd_roll']
+        """
+        self._check_fitted()
+        names = list(HEAD_CHANNELS if self.region_ == "head" else HANDS_CHANNELS)
+        return names + [f"d_{n}" for n in names] if self.velocity else names
 
     def _features(self, session: Session) -> torch.Tensor:
         """The region's ``(T, D)`` angles, minus their moving average when ``detrend_s`` is set,

@@ -166,12 +166,11 @@ def step_prefilter(args) -> None:
 def prefilter_one(args, gesture: str, out: Path) -> None:
     import torch
 
-    from torchgesture.io.session import HANDS_CHANNELS, HEAD_CHANNELS
     from torchgesture.prefilter import Prefilter
 
     r = fitted(args, gesture)
     pf = r.prefilter_
-    names = list(HEAD_CHANNELS if args.region == "head" else HANDS_CHANNELS)
+    names = r.feature_names()  # with velocities appended, the prefilter has a classifier per velocity too
     module = Prefilter.from_estimator(pf) if hasattr(pf, "weights_") else None
     passed = candidates = 0
     if module is not None:  # pass rate over the corpus: the prefilter mask needs no DTAK
