@@ -166,9 +166,9 @@ def _check_retrieval(exp: Path, gestures: list[str], region: str) -> None:
         assert pf["gesture"] == g and pf["selected"] and 0.0 <= pf["fused_loo_accuracy"] <= 1.0
         th = json.loads((exp / f"threshold_{g}.json").read_text())
         # one prefilter classifier per feature dimension, the velocities' too
-        channels = ["yaw", "pitch", "roll"] if region == "head" else None
-        if channels and th["velocity"]:
-            assert pf["dims"] == channels + [f"d_{c}" for c in channels] and set(pf["loo_accuracy"]) == set(pf["dims"])
+        if region == "head" and th["velocity"]:
+            assert pf["dims"] == ["yaw", "pitch", "roll", "d_yaw", "d_pitch", "d_roll"]
+            assert set(pf["loo_accuracy"]) == set(pf["dims"])
         assert th["policy"] == "cv" and len(th["folds"]) == 3 and not math.isnan(th["threshold"])
         assert th["velocity"] == (region == "head")  # retrieval_velocity: the head recipes' detectors see velocities
         assert th["dim_weights"] is None  # retrieval_dim_weights: none

@@ -493,8 +493,8 @@ def test_feature_names_follow_the_features(tmp_path):
     plain = GestureRetriever.default().fit(c, c / "examples.csv", "so_what", "hands")
     assert len(plain.feature_names()) == 12 == plain.prefilter_.n_features_in_
     assert plain.feature_names()[:3] == ["l_upperarm_yaw", "l_upperarm_pitch", "l_upperarm_roll"]
-    fast = GestureRetriever.default(velocity=True).fit(c, c / "examples.csv", "shake", "head")
-    assert fast.feature_names() == ["yaw", "pitch", "roll", "d_yaw", "d_pitch", "d_roll"]
-    assert fast.prefilter_.n_features_in_ == 6
+    with_velocity = GestureRetriever.default(velocity=True).fit(c, c / "examples.csv", "shake", "head")
+    assert with_velocity.feature_names() == ["yaw", "pitch", "roll", "d_yaw", "d_pitch", "d_roll"]
+    assert with_velocity.prefilter_.n_features_in_ == 6
     with pytest.raises(RuntimeError, match="fit"):
         GestureRetriever.default().feature_names()
