@@ -575,6 +575,13 @@ def _corpora(args) -> list[tuple[str, str, Path, list[str], list[str], list[tupl
     return out
 
 
+def _save(cache: Path, saved: dict) -> None:
+    """Pickle the rows to ``cache`` through a temporary file: an interrupted run keeps the last
+    complete cache."""
+    with atomic_path(cache) as tmp, open(tmp, "wb") as f:
+        pickle.dump(saved, f)
+
+
 def _seed_list(text: str) -> list[int]:
     """``"6-9"`` → [6, 7, 8, 9]; ``"1,3"`` → [1, 3]; ``""`` → []."""
     out = []
@@ -618,8 +625,7 @@ def main(argv=None) -> None:
             saved = pickle.load(f)
         if args.refresh:
             refresh(args, saved, tuple(args.refresh))
-            with atomic_path(cache) as tmp, open(tmp, "wb") as f:
-                pickle.dump(saved, f)
+            _save(cache, saved)
         write_docs(saved["results"], saved["machine"], saved.get("sweep"), saved.get("seeds"), saved.get("refreshed"),
                    saved.get("date"))
         return
@@ -633,6 +639,10 @@ def main(argv=None) -> None:
     started = datetime.date.today().isoformat()
     print(f"{machine}; torch {torch.__version__}, stumpy {stumpy.__version__}\n", flush=True)
     results, sweep = {}, None
+
+    def checkpoint(**more):  # keep the rows so far: --from-cache rewrites the docs
+        _save(cache, {"results": results, "machine": machine, "date": started, "sweep": sweep, **more})
+
     for name, title, corpus, tune, search, targets in _corpora(args):
         rows, inputs = [], {}
         for label, region in targets:
@@ -644,22 +654,19 @@ def main(argv=None) -> None:
                                                   for m, v in r["prf"].items()), file=sys.stderr, flush=True)
             results[name] = (title, rows)
             if not (args.targets or args.tg_options):
-                with open(cache, "wb") as f:  # keep the rows so far: --from-cache rewrites the docs
-                    pickle.dump({"results": results, "machine": machine, "date": started, "sweep": sweep}, f)
+                checkpoint()
         if name == "bandai" and not args.quick:
             t0 = time.perf_counter()
             sweep = exclusion_sweep(rows, inputs, corpus, tune, search)
             print(f"exclusion sweep {sweep} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-            with open(cache, "wb") as f:
-                pickle.dump({"results": results, "machine": machine, "date": started, "sweep": sweep}, f)
+            checkpoint()
         print(table(title, rows, E2E, ("MASS", "sDTW")) + "\n", flush=True)
         if not args.no_ablation:
             print(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) + "\n", flush=True)
     seeds = None
     if "bandai" in results and args.bandai_seeds and not (args.quick or args.targets or args.tg_options):
         seeds = {0: results["bandai"][1], **seed_rows(args, [k for k in args.bandai_seeds if k != 0])}
-        with open(cache, "wb") as f:
-            pickle.dump({"results": results, "machine": machine, "date": started, "sweep": sweep, "seeds": seeds}, f)
+        checkpoint(seeds=seeds)
         print(seeds_table(seeds) + "\n", flush=True)
     if args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or len(results) < 2:
         return
