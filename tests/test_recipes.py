@@ -122,6 +122,22 @@ def test_every_recipe_config_resolves():
                                                                         "so_what", "to_fro"]
 
 
+def test_demo_uses_the_synthetic_recipes_settings():
+    """`torchgesture demo` spells each region's retrieval features and DBN structure once more
+    (it runs no recipe); they must stay those of the recipes' default configs."""
+    from torchgesture.cli import demo
+
+    assert {region: list(gs) for region, gs in demo.GESTURES.items()} == SYNTHETIC
+    for region, gestures in SYNTHETIC.items():
+        for gesture in gestures:
+            defaults = RECIPES / gesture / "conf" / "default.yaml"
+            cfg = config.resolve(defaults, None, [], [f"gesture={gesture}", f"region={region}"])
+            assert ("--velocity" in demo.RETRIEVAL_FEATURES[region]) == cfg["retrieval_velocity"], gesture
+            structure = dict(zip(demo.DBN_STRUCTURE[region][::2], demo.DBN_STRUCTURE[region][1::2]))
+            assert structure == {"--exclusive": cfg["dbn_exclusive"], "--mean-prior": str(cfg["dbn_mean_prior"])}, gesture
+            assert cfg["dbn_states"] == 16, gesture  # demo leaves train-dbn's --states at its default, 16
+
+
 def test_run_sh_options(tmp_path):
     out = run_recipe("shake", "--help").stdout
     assert "--stop-stage" in out and "6 train_dbn" in out and "11 learned_retrieval" in out

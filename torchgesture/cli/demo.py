@@ -23,7 +23,8 @@ GESTURES = {"head": ("shake", "nod"), "hands": ("so_what", "to_fro", "regress")}
 #: velocity bursts, found far more precisely with the angles' velocities appended (docs/dbn.md).
 RETRIEVAL_FEATURES = {"head": ("--velocity",), "hands": ()}
 #: ``train-dbn`` structure per region: the DBN that met the most constraint-fidelity goals, as the
-#: recipes use it (docs/dbn.md): 16 states, some reserved per gesture with held means.
+#: recipes use it (docs/dbn.md): 16 states, some reserved per gesture with held means. A test
+#: (tests/test_recipes.py) keeps both tables equal to the recipes' default configs.
 DBN_STRUCTURE = {"head": ("--exclusive", 6, "--mean-prior", "inf"),
                  "hands": ("--exclusive", 4, "--mean-prior", "inf")}
 
