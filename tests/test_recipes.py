@@ -125,8 +125,12 @@ def test_every_recipe_config_resolves():
 def test_demo_uses_the_synthetic_recipes_settings():
     """`torchgesture demo` spells each region's retrieval features and DBN structure once more
     (it runs no recipe); they must stay those of the recipes' default configs."""
-    from torchgesture.cli import demo
+    import argparse
 
+    from torchgesture.cli import demo, train_dbn
+
+    parser = argparse.ArgumentParser()
+    train_dbn.add_arguments(parser)
     assert {region: list(gs) for region, gs in demo.GESTURES.items()} == SYNTHETIC
     for region, gestures in SYNTHETIC.items():
         for gesture in gestures:
@@ -135,7 +139,7 @@ def test_demo_uses_the_synthetic_recipes_settings():
             assert ("--velocity" in demo.RETRIEVAL_FEATURES[region]) == cfg["retrieval_velocity"], gesture
             structure = dict(zip(demo.DBN_STRUCTURE[region][::2], demo.DBN_STRUCTURE[region][1::2]))
             assert structure == {"--exclusive": cfg["dbn_exclusive"], "--mean-prior": str(cfg["dbn_mean_prior"])}, gesture
-            assert cfg["dbn_states"] == 16, gesture  # demo leaves train-dbn's --states at its default, 16
+            assert cfg["dbn_states"] == parser.get_default("states"), gesture  # demo leaves --states at its default
 
 
 def test_run_sh_options(tmp_path):
