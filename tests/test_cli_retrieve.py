@@ -93,6 +93,13 @@ def test_learned_encoder(corpus, tmp_path, capsys):
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "sigma 0.3;" in line and "contrast on" in line  # the raw-angle part's width
     assert all(d.score >= 0.5 for d in read_csv(tmp_path / "enc.csv"))
+    assert retrieve(corpus, tmp_path / "es.csv", "--encoder-steps", "10", "--early-stopping", "--threshold", "0.5",
+                    "--sessions", "synth_002", "--summary", str(tmp_path / "es.json")) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "learned encoder (10 steps, stopped at 10, 10)" in line  # one check, at step 10, per encoder
+    assert json.loads((tmp_path / "es.json").read_text())["early_stopping"] is True
+    assert retrieve(corpus, tmp_path / "es0.csv", "--early-stopping", "--threshold", "0.5") == 2
+    assert "give --encoder-steps N too" in capsys.readouterr().err and not (tmp_path / "es0.csv").exists()
     with pytest.raises(SystemExit):  # argparse refuses it before anything runs
         retrieve(corpus, tmp_path / "none.csv", "--encoder-steps", "0")
     assert "expected a positive integer" in capsys.readouterr().err and not (tmp_path / "none.csv").exists()

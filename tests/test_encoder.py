@@ -16,6 +16,7 @@ from torchgesture.models.encoder import (
     EncoderTraining,
     AlignerEnsemble,
     FrameEncoder,
+    HeldOutCheck,
     LearnedAligner,
     _loo_mean,
     attach_encoder,
@@ -211,6 +212,67 @@ def test_training_is_reproducible(toy, trained):
         assert torch.equal(a, b), k
 
 
+def test_fixed_negatives_are_seeded_distinct_and_drawable(toy):
+    examples, lengths, stream = toy
+    windows = [torch.tensor([[0, 20], [5, 25], [50, 22], [100, 30], [200, 21]])]
+    data = ContrastiveBatches(examples, lengths, [stream], steps=1, windows=windows)
+    s, a, n = data.fixed_negatives(3, seed=7)
+    assert s.shape == a.shape == n.shape == (3,)
+    assert all(torch.equal(x, y) for x, y in zip((s, a, n), data.fixed_negatives(3, seed=7)))
+    assert {(x, y) for x, y in zip(a.tolist(), n.tolist())} <= {tuple(w) for w in windows[0].tolist()}
+    assert len({(x, y) for x, y in zip(a.tolist(), n.tolist())}) == 3  # without replacement
+    everything = data.fixed_negatives(100, seed=7)  # more than there are: every window once
+    assert sorted(zip(everything[1].tolist(), everything[2].tolist())) == sorted(map(tuple, windows[0].tolist()))
+    free = ContrastiveBatches(examples, lengths, [stream], steps=1)  # any window of the segmenter's lengths
+    _, a, n = free.fixed_negatives(50, seed=0)
+    assert torch.all(a + n <= len(stream)) and int(n.min()) >= math.floor(0.9 * int(lengths.min()))
+    assert not torch.equal(a, free.fixed_negatives(50, seed=1)[1])
+    with pytest.raises(ValueError, match="positive number of windows"):
+        data.fixed_negatives(0, seed=0)
+
+
+def test_held_out_early_stopping(toy):
+    """hold_out: the example stays out of training, the check runs every check_every steps, and
+    the encoder returned is the one at the best check: the same weights as training the other
+    examples for exactly that many steps (batch i depends only on the seed and i)."""
+    examples, lengths, stream = toy
+    encoder, module = train_encoder(examples, lengths, [stream], steps=30, hold_out=1, check_every=10, dim=8,
+                                    hidden=16, seed=0, progress=False, return_module=True)
+    steps = [s for s, _ in module.checks]
+    values = [v for _, v in module.checks]
+    assert steps == [10, 20, 30] and len(module.history) == 30
+    assert module.best_step == steps[values.index(max(values))]
+    keep = torch.tensor([0, 2, 3, 4])
+    short = train_encoder(examples[keep], lengths[keep], [stream], steps=module.best_step, dim=8, hidden=16, seed=0,
+                          progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(encoder.state_dict().values(), short.state_dict().values()))
+    # the recorded score is HeldOutCheck's on the fixed negatives of seed + 1000
+    data = ContrastiveBatches(examples[keep], lengths[keep], [stream], steps=1)
+    s, a, n = data.fixed_negatives(128, seed=1000)
+    check = HeldOutCheck(examples[1, : int(lengths[1])], examples[keep], lengths[keep], [(data.streams[0], a, n)])
+    assert check.score(encoder) == pytest.approx(max(values), abs=1e-12)
+    # the held-out example ranks above most negatives once trained, not before
+    torch.manual_seed(0)
+    assert check.score(encoder) > check.score(FrameEncoder(3, dim=8, hidden=16))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"hold_out": 5}, "index of one of the 5 examples"), ({"hold_out": True}, "index of one"),
+    ({"hold_out": 0, "check_every": 0}, r"check_every must be a number of steps in \[1, steps=4\]"),
+    ({"hold_out": 0, "check_every": 5}, "check_every must be"),
+])
+def test_held_out_errors(toy, kwargs, match):
+    examples, lengths, stream = toy
+    with pytest.raises(ValueError, match=match):
+        train_encoder(examples, lengths, [stream], steps=4, progress=False, **kwargs)
+    with pytest.raises(ValueError, match="at least 3 examples"):
+        train_encoder(examples[:2], lengths[:2], [stream], steps=4, hold_out=0, check_every=2, progress=False)
+    with pytest.raises(ValueError, match="every must be a positive integer"):
+        HeldOutCheck(examples[0], examples[1:], lengths[1:], [], every=0)
+    with pytest.raises(ValueError, match=r"quantile must lie in \[0, 1\]"):
+        HeldOutCheck(examples[0], examples[1:], lengths[1:], [], quantile=1.5)
+
+
 # ------------------------------------------------------------------------------ inference
 
 
@@ -337,6 +399,24 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
     assert r.retrieve(threshold=-1.0)
 
 
+def test_learned_aligner_early_stopping(nod_corpus):
+    """early_stopping: encoder k trains without example (seed + k) mod E, as train_encoder's
+    hold_out, and records its checks; two examples are too few to hold one out."""
+    corpus, examples = nod_corpus
+    three = examples + [Span(22, 23, "nod", "s1")]
+    r = learned_retriever(steps=20, dim_weights=None, encoder_options={"early_stopping": True, "check_every": 10})
+    r.fit(corpus, three, "nod", "head")
+    streams, windows = negative_windows(r)
+    for k, part in enumerate(r.aligner_.parts[1:]):
+        assert [s for s, _ in part.checks] == [10, 20] and part.best_step in (10, 20)
+        ref = train_encoder(r.example_frames_, r.example_lengths_, streams, windows=windows, steps=20, seed=k,
+                            hold_out=k % 3, check_every=10, progress=False)
+        assert all(torch.equal(x, y) for x, y in zip(part.encoder.state_dict().values(), ref.state_dict().values()))
+    assert r.retrieve(threshold=-1.0)
+    with pytest.raises(ValueError, match="at least 3 examples"):
+        learned_retriever(steps=20, encoder_options={"early_stopping": True}).fit(corpus, examples, "nod", "head")
+
+
 def test_learned_aligner_with_dimension_weights(nod_corpus):
     """dim_weights reach every part: the raw share is split between the unweighted and the weighted
     kernel (each with its own width), and each encoder learns from and encodes the frames scaled by
@@ -396,7 +476,9 @@ def test_aligner_ensemble_checks():
                                            ({"n_encoders": 0}, "n_encoders must be a positive integer"),
                                            ({"raw_weight": 1.0}, r"raw_weight must be in \[0, 1\)"),
                                            ({"encoder_sigma": -1.0}, "encoder_sigma must be a positive number"),
-                                           ({"warp_weight": 2.0}, "warp_weight")])
+                                           ({"warp_weight": 2.0}, "warp_weight"),
+                                           ({"early_stopping": 1}, "early_stopping must be True or False"),
+                                           ({"hold_out": 0}, "pass early_stopping=True instead")])
 def test_learned_aligner_bad_config(kwargs, match):
     with pytest.raises(ValueError, match=match):
         LearnedAligner(**kwargs)

@@ -52,6 +52,11 @@ def add_arguments(parser) -> None:
                              "examples against unlabelled windows of the corpus, and score by the mean of DTAK on "
                              "the raw angles and on their embeddings (e.g. 60; contrast then defaults to off and "
                              "--dim-weights to consistency; docs/learned-retrieval.md)")
+    parser.add_argument("--early-stopping", action="store_true",
+                        help="with --encoder-steps N: each encoder trains without one of the examples, for at most "
+                             "N steps (e.g. 120), and keeps the weights at which that example ranked best against "
+                             "unlabelled windows, checked every 10 steps (needs 3 or more examples; "
+                             "docs/learned-retrieval.md)")
     parser.add_argument("--velocity", action="store_true",
                         help="append the angles' velocities to them as features (finds velocity bursts on a "
                              "drifting posture; off by default, see docs/retrieval.md)")
@@ -100,6 +105,12 @@ def _sigma(text: str | None):
     return value
 
 
+def _stopped(retriever) -> str:
+    """``", stopped at 40, 70"``: the steps early stopping kept, one per encoder ("" without it)."""
+    steps = [p.best_step for p in getattr(retriever.aligner_, "parts", [retriever.aligner_]) if hasattr(p, "best_step")]
+    return f", stopped at {', '.join(map(str, steps))}" if steps else ""
+
+
 def run(args) -> int:
     import json
     import time
@@ -137,12 +148,16 @@ def run(args) -> int:
         options["contrast"] = args.contrast
     if args.detrend is not None and not args.detrend > 0:
         raise FormatError("--detrend", f"expected a positive number of seconds, got {args.detrend}")
+    if args.early_stopping and args.encoder_steps is None:
+        raise FormatError("--early-stopping", "it stops the encoders' training: give --encoder-steps N too")
     if args.encoder_steps is None:
         retriever = GestureRetriever.default(sigma=_sigma(args.sigma), **options)
     else:
         from ..models.encoder import learned_retriever
 
-        retriever = learned_retriever(args.encoder_steps, sigma=_sigma(args.sigma), **options)
+        retriever = learned_retriever(args.encoder_steps, sigma=_sigma(args.sigma),
+                                      encoder_options={"early_stopping": True} if args.early_stopping else None,
+                                      **options)
     retriever.fit(corpus, args.examples, args.gesture, args.region, progress=not args.quiet)
     tune = None
     if args.tune and args.threshold is None:
@@ -188,7 +203,7 @@ def run(args) -> int:
     if args.summary:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
-                   "warp_weight": warp, "encoder_steps": args.encoder_steps,
+                   "warp_weight": warp, "encoder_steps": args.encoder_steps, "early_stopping": args.early_stopping,
                    "velocity": retriever.velocity, "dim_weights": None if retriever.dim_weights_ is None
                    else [round(w, 4) for w in retriever.dim_weights_.tolist()],
                    "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
@@ -199,6 +214,6 @@ def run(args) -> int:
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
           f"warp weight {warp:g}; {'consistency-weighted dimensions; ' if retriever.dim_weights_ is not None else ''}"
           f"contrast {'on' if contrast else 'off'}; "
-          f"{f'learned encoder ({args.encoder_steps} steps); ' if args.encoder_steps else ''}"
+          f"{f'learned encoder ({args.encoder_steps} steps{_stopped(retriever)}); ' if args.encoder_steps else ''}"
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0

@@ -23,6 +23,7 @@ The design and the measurements are in ``docs/learned-retrieval.md``.
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import math
 import os
@@ -38,7 +39,7 @@ from torch.nn import functional as F
 from ..dtak import _check_warp, adaptive_sigma, cdist_dtak, multiscale_dtak
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
-from ..retrieval import examples_threshold, loo_scores, pairwise_dtak
+from ..retrieval import _median, examples_threshold, loo_scores, pairwise_dtak
 from ..soft_dtak import soft_cdist_dtak
 from .._runtime import torch_threads
 
@@ -50,6 +51,7 @@ __all__ = [
     "EncodedAligner",
     "EncoderTraining",
     "FrameEncoder",
+    "HeldOutCheck",
     "LearnedAligner",
     "attach_encoder",
     "learned_retriever",
@@ -267,6 +269,17 @@ class ContrastiveBatches(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return self.steps
 
+    def fixed_negatives(self, n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``n`` drawable windows without replacement (fewer if fewer exist), the same for the same
+        ``seed``: ``(stream, start, length)``, each ``(n,)`` long (the held-out check's negatives)."""
+        if n < 1:
+            raise ValueError(f"n must be a positive number of windows, got {n}")
+        pick = torch.randperm(int(self._cum[-1]), generator=torch.Generator().manual_seed(seed))[:n].numpy()
+        j = np.searchsorted(self._cum, pick, side="right")
+        stream, start, length, count = self._items[j].T
+        start = start + pick - (self._cum[j] - count)
+        return torch.from_numpy(stream), torch.from_numpy(start), torch.from_numpy(length)
+
     def __getitem__(self, i: int) -> dict:
         if not 0 <= i < self.steps:
             raise IndexError(i)
@@ -381,6 +394,69 @@ class EncoderTraining(_Base):
         return torch.optim.AdamW(self.encoder.parameters(), lr=self.lr, weight_decay=self.weight_decay)
 
 
+class HeldOutCheck(L.Callback if L is not None else object):
+    """Early stopping on a held-out example: every ``every`` training steps, score how well the
+    encoder ranks an example it does not train on, and keep the weights of the best check.
+
+    The score is the held-out example's median hard DTAK (on the embeddings) against the training
+    examples, minus the ``quantile`` of the same median over fixed negative windows: high when
+    the held-out example scores like a training example and above nearly every negative. The
+    training loss reaches ~0 within tens of steps, so it cannot tell when to stop; an unseen
+    instance can (``docs/learned-retrieval.md``).
+
+    Args:
+        held_out: ``(L, D)`` frames of the held-out example.
+        examples: ``(E, L, D)`` padded training examples; example_lengths: ``(E,)``.
+        negatives: ``(stream, starts, lengths)`` per stream: the fixed negative windows.
+        sigma: the kernel width on the embeddings; warp_weight: DTAK's warping-step weight.
+
+    After training: ``checks`` lists ``(step, score)``; ``best_step`` and ``best_state`` are the
+    first check with the highest score and its weights.
+    """
+
+    def __init__(self, held_out: torch.Tensor, examples: torch.Tensor, example_lengths: torch.Tensor,
+                 negatives: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], sigma: float = DEFAULT_SIGMA,
+                 warp_weight: float = 0.0, every: int = 10, quantile: float = 0.9):
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be a positive integer number of steps, got {every!r}")
+        if not 0 <= quantile <= 1:
+            raise ValueError(f"quantile must lie in [0, 1], got {quantile}")
+        self.held_out, self.examples, self.example_lengths = held_out, examples, example_lengths
+        self.negatives, self.sigma, self.warp_weight = list(negatives), sigma, warp_weight
+        self.every, self.quantile = every, quantile
+        self.checks: list[tuple[int, float]] = []
+        self.best_step: int | None = None
+        self.best_state: dict | None = None
+
+    def score(self, encoder: FrameEncoder) -> float:
+        """The held-out score of ``encoder`` now (see the class)."""
+        with torch.no_grad():
+            held = encoder(self.held_out[None]).double()
+            train = encoder(self.examples, self.example_lengths).double()
+            windows = [(w, n) for stream, starts, lengths in self.negatives
+                       for w, n in zip(encoder.encode_windows(stream, starts, lengths), lengths.tolist())]
+            neg = nn.utils.rnn.pad_sequence([w[:n] for w, n in windows], batch_first=True).double()
+            neg_lengths = torch.tensor([n for _, n in windows])
+            pos = _median(cdist_dtak(held, train, self.sigma, torch.tensor([len(self.held_out)]),
+                                     self.example_lengths, warp_weight=self.warp_weight), -1)[0]
+            negs = _median(cdist_dtak(neg, train, self.sigma, neg_lengths, self.example_lengths,
+                                      warp_weight=self.warp_weight), -1)
+            return float(pos - torch.quantile(negs, self.quantile))
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step % self.every:
+            return
+        encoder = module.encoder
+        training = encoder.training
+        encoder.eval()
+        value = self.score(encoder)
+        encoder.train(training)
+        self.checks.append((step, value))
+        if self.best_step is None or value > max(v for _, v in self.checks[:-1]):
+            self.best_step, self.best_state = step, copy.deepcopy(encoder.state_dict())
+
+
 @contextlib.contextmanager
 def _quiet_lightning():
     """Silence Lightning's banner lines and its advice about data-loader workers (a batch is
@@ -406,12 +482,19 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
                   n_negatives: int = 32, n_hard: int = 16, crop: float = 0.1, scale: float = 0.0,
                   noise: float = 0.0, sigma: float = DEFAULT_SIGMA,
                   gamma: float = 0.05, temperature: float = 0.05, lr: float = 3e-3, weight_decay: float = 1e-4,
-                  seed: int = 0, progress: bool = True, accelerator: str = "cpu", num_threads: int | None = 1,
+                  seed: int = 0, hold_out: int | None = None, check_every: int = 10, n_check_windows: int = 128,
+                  progress: bool = True, accelerator: str = "cpu", num_threads: int | None = 1,
                   return_module: bool = False) -> FrameEncoder | tuple[FrameEncoder, EncoderTraining]:
     """Train a :class:`FrameEncoder` from the examples and random windows of ``streams``.
 
     Runs a Lightning ``Trainer`` for ``steps`` steps (one :class:`ContrastiveBatches` batch each),
     with ``lightning.seed_everything(seed)``: the same arguments give the same weights.
+
+    With ``hold_out``, that example is left out of training, and the encoder returned has the
+    weights of the best of the :class:`HeldOutCheck` scores taken every ``check_every`` steps
+    (``steps`` is then the most it trains), against ``n_check_windows`` negative windows fixed
+    by ``seed`` (:meth:`ContrastiveBatches.fixed_negatives`). The module's ``checks`` and
+    ``best_step`` record them.
 
     Args:
         examples: ``(E, L, D)`` padded example frames (e.g. ``GestureRetriever.example_frames_``);
@@ -421,6 +504,10 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
         windows, hard_negatives, n_negatives, n_hard, crop, scale, noise: see :class:`ContrastiveBatches`.
         dim, hidden, kernel_size, layers: see :class:`FrameEncoder`.
         sigma, gamma, temperature, lr, weight_decay: see :class:`EncoderTraining`.
+        hold_out: index of the example kept out of training for early stopping; None: every
+            example trains and the last step's weights are returned.
+        check_every, n_check_windows: how often the held-out check runs, and on how many
+            negative windows.
         progress: Lightning's progress bar (loss, mean positive and negative score).
         accelerator: Lightning's accelerator (``"cpu"``; ``"gpu"`` works too).
         num_threads: torch's intra-op threads during training (restored afterwards); None keeps
@@ -434,20 +521,39 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
     """
     if L is None:  # pragma: no cover
         raise ImportError("train_encoder needs lightning (pip install lightning)")
+    lengths = _lengths_or_full(example_lengths, examples.shape[0], examples.shape[1], examples.device)
+    check = None
+    if hold_out is not None:
+        if isinstance(hold_out, bool) or not isinstance(hold_out, int) or not 0 <= hold_out < len(lengths):
+            raise ValueError(f"hold_out must be the index of one of the {len(lengths)} examples, got {hold_out!r}")
+        if len(lengths) < 3:
+            raise ValueError(f"hold_out needs at least 3 examples (2 to train on), got {len(lengths)}")
+        if isinstance(check_every, bool) or not isinstance(check_every, int) or not 1 <= check_every <= steps:
+            raise ValueError(f"check_every must be a number of steps in [1, steps={steps}], got {check_every!r}")
+        keep = torch.tensor([i for i in range(len(lengths)) if i != hold_out])
+        held = examples[hold_out, : int(lengths[hold_out])]
+        examples, lengths = examples[keep], lengths[keep]
     with _quiet_lightning(), torch_threads(num_threads):
         L.seed_everything(seed, verbose=False)
         encoder = FrameEncoder(examples.shape[2], dim=dim, hidden=hidden, kernel_size=kernel_size, layers=layers)
-        data = ContrastiveBatches(examples, example_lengths, streams, steps, n_negatives=n_negatives, windows=windows,
+        data = ContrastiveBatches(examples, lengths, streams, steps, n_negatives=n_negatives, windows=windows,
                                   hard_negatives=hard_negatives, n_hard=n_hard, crop=crop, scale=scale, noise=noise,
                                   seed=seed)
+        if hold_out is not None:
+            stream, start, length = data.fixed_negatives(n_check_windows, seed + 1000)
+            negatives = [(data.streams[k], start[stream == k], length[stream == k]) for k in stream.unique().tolist()]
+            check = HeldOutCheck(held, examples, lengths, negatives, sigma=sigma, every=check_every)
         module = EncoderTraining(encoder, data.streams, sigma=sigma, gamma=gamma, temperature=temperature, lr=lr,
                                  weight_decay=weight_decay)
         trainer = L.Trainer(max_steps=steps, max_epochs=1, accelerator=accelerator, devices=1, logger=False,
                             enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=progress,
-                            num_sanity_val_steps=0)
+                            num_sanity_val_steps=0, callbacks=[check] if check else None)
         loader = torch.utils.data.DataLoader(data, batch_size=None, shuffle=False)
         trainer.fit(module, loader)
     encoder = module.encoder.cpu().eval()
+    if check is not None:
+        encoder.load_state_dict(check.best_state)
+        module.checks, module.best_step = check.checks, check.best_step
     return (encoder, module) if return_module else encoder
 
 
@@ -643,16 +749,23 @@ class LearnedAligner(nn.Module):
         warp_weight: DTAK's warping-step weight (the retriever's default, 0).
         seed: the first training seed (same seeds, same encoders).
         backend: the DTAK backend.
-        train_options: more keyword arguments of :func:`train_encoder` (``dim``, ``scale``, ...).
+        early_stopping: encoder k (seed ``s = seed + k``) trains without example ``s mod E`` and
+            keeps the weights at which that example ranked best (:class:`HeldOutCheck`, every
+            ``check_every`` steps); ``steps`` is then the most it trains. The retriever still
+            scores against every example.
+        train_options: more keyword arguments of :func:`train_encoder` (``dim``, ``scale``,
+            ``check_every``, ...).
 
     >>> LearnedAligner(steps=30)
     LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0)
+    >>> LearnedAligner(steps=120, early_stopping=True)
+    LearnedAligner(steps=120, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0, early_stopping=True)
     """
 
     def __init__(self, steps: int = DEFAULT_STEPS, n_encoders: int = 2, raw_weight: float = 0.5, sigma: float = 1.0,
                  encoder_sigma: float = DEFAULT_SIGMA, warp_weight: float = 0.0, seed: int = 0,
                  backend: str = "auto", weights: torch.Tensor | None = None, keep_unweighted: bool = True,
-                 **train_options):
+                 early_stopping: bool = False, **train_options):
         super().__init__()
         for name, value in (("steps", steps), ("n_encoders", n_encoders)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -666,6 +779,11 @@ class LearnedAligner(nn.Module):
         self.sigma, self.encoder_sigma = float(sigma), float(encoder_sigma)
         self.seed, self.backend, self.weights = seed, backend, weights
         self.keep_unweighted = bool(keep_unweighted)
+        if not isinstance(early_stopping, bool):
+            raise ValueError(f"early_stopping must be True or False, got {early_stopping!r}")
+        if "hold_out" in train_options:
+            raise ValueError("hold_out is chosen per encoder; pass early_stopping=True instead")
+        self.early_stopping = early_stopping
         self.warp_weight = _check_warp(warp_weight)
         self.train_options = train_options
 
@@ -686,13 +804,18 @@ class LearnedAligner(nn.Module):
         if scale is not None:
             streams, hard, examples = [x * scale for x in streams], [h * scale for h in hard], examples * scale
         encoded = []
+        n_examples = len(retriever.example_lengths_)
         for k in range(self.n_encoders):
+            seed = self.seed + k
+            hold_out = seed % n_examples if self.early_stopping else None
             encoder, module = train_encoder(examples, retriever.example_lengths_, streams,
                                             windows=windows, hard_negatives=hard, steps=self.steps,
-                                            sigma=self.encoder_sigma, seed=self.seed + k, progress=progress,
+                                            sigma=self.encoder_sigma, seed=seed, hold_out=hold_out, progress=progress,
                                             return_module=True, **self.train_options)
             encoded.append(EncodedAligner(encoder, self.encoder_sigma, self.backend, self.warp_weight, scale))
             encoded[-1].history = module.history
+            if self.early_stopping:
+                encoded[-1].checks, encoded[-1].best_step = module.checks, module.best_step
         if self.raw_weight == 0 and len(encoded) == 1:
             return encoded[0]
         raw = [MultiScaleDTAK(self.sigma, self.backend, self.warp_weight, self.weights)] if self.raw_weight else []
@@ -713,7 +836,8 @@ class LearnedAligner(nn.Module):
     def extra_repr(self) -> str:
         return (f"steps={self.steps}, n_encoders={self.n_encoders}, raw_weight={self.raw_weight:g}, "
                 f"encoder_sigma={self.encoder_sigma:g}, warp_weight={self.warp_weight:g}, seed={self.seed}"
-                + ("" if self.keep_unweighted else ", keep_unweighted=False"))
+                + ("" if self.keep_unweighted else ", keep_unweighted=False")
+                + (", early_stopping=True" if self.early_stopping else ""))
 
 
 def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int = 2, raw_weight: float = 0.5,
