@@ -401,8 +401,9 @@ class HeldOutCheck(L.Callback if L is not None else object):
     The score is the held-out example's median hard DTAK (on the embeddings) against the training
     examples, minus the ``quantile`` of the same median over fixed negative windows: high when
     the held-out example scores like a training example and above nearly every negative. The
-    training loss reaches ~0 within tens of steps, so it cannot tell when to stop; an unseen
-    instance can (``docs/learned-retrieval.md``).
+    training loss reaches ~0 within tens of steps, so it cannot tell when to stop; the held-out
+    example is asked instead. Measured in ``docs/learned-retrieval.md`` (session 12): a gain on
+    the development corpora, within the training draws' noise on the held-out ones.
 
     Args:
         held_out: ``(L, D)`` frames of the held-out example.
