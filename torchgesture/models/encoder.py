@@ -275,10 +275,13 @@ class ContrastiveBatches(torch.utils.data.Dataset):
         if n < 1:
             raise ValueError(f"n must be a positive number of windows, got {n}")
         pick = torch.randperm(int(self._cum[-1]), generator=torch.Generator().manual_seed(seed))[:n].numpy()
-        j = np.searchsorted(self._cum, pick, side="right")
+        return tuple(torch.from_numpy(a) for a in self._windows_at(pick))
+
+    def _windows_at(self, draw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Indices into the drawable windows (``[0, _cum[-1])``) → their ``(stream, start, length)``."""
+        j = np.searchsorted(self._cum, draw, side="right")
         stream, start, length, count = self._items[j].T
-        start = start + pick - (self._cum[j] - count)
-        return torch.from_numpy(stream), torch.from_numpy(start), torch.from_numpy(length)
+        return stream, start + draw - (self._cum[j] - count), length
 
     def __getitem__(self, i: int) -> dict:
         if not 0 <= i < self.steps:
@@ -302,10 +305,7 @@ class ContrastiveBatches(torch.utils.data.Dataset):
         if self.noise:
             pos = pos + self.noise * torch.from_numpy(rng.standard_normal(pos.shape)).float()
         # negatives: uniform over every drawable window
-        draw = rng.integers(0, self._cum[-1], self.n_negatives)
-        j = np.searchsorted(self._cum, draw, side="right")
-        stream, start, length, count = self._items[j].T
-        start = start + draw - (self._cum[j] - count)
+        stream, start, length = self._windows_at(rng.integers(0, self._cum[-1], self.n_negatives))
         item = {"pos": pos, "pos_len": pl, "neg_stream": torch.from_numpy(stream),
                 "neg_start": torch.from_numpy(start), "neg_len": torch.from_numpy(length)}
         if self.hard:
