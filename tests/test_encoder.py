@@ -451,6 +451,17 @@ def test_learned_aligner_with_dimension_weights(nod_corpus):
     torch.testing.assert_close(alone.aligner_.parts[1].encoder.state_dict(), e0.encoder.state_dict())
 
 
+def test_learned_aligner_encoder_architecture(nod_corpus):
+    """encoder_options reach FrameEncoder: kernel_size=3 gives every encoder a context of 2 frames
+    (docs/learned-retrieval.md, session 14), and the retriever searches with them."""
+    corpus, examples = nod_corpus
+    r = learned_retriever(steps=3, encoder_options={"kernel_size": 3, "hidden": 8}).fit(corpus, examples, "nod", "head")
+    encoders = [p.encoder for p in r.aligner_.parts[2:]]
+    assert len(encoders) == 2 and all(e.config["kernel_size"] == 3 and e.config["hidden"] == 8 for e in encoders)
+    assert all(e.context == 2 for e in encoders)
+    assert r.retrieve(threshold=-1.0)
+
+
 def test_learned_aligner_one_encoder_alone(nod_corpus):
     corpus, examples = nod_corpus
     r = learned_retriever(steps=3, n_encoders=1, raw_weight=0.0).fit(corpus, examples, "nod", "head")
