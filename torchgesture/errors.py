@@ -32,3 +32,9 @@ class FormatError(TorchGestureError, ValueError):
         self.line = line
         where = self.path if line is None else f"{self.path}:{line}"
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):
+        # pickle rebuilds an exception from ``args`` (the one formatted string) unless told the
+        # constructor's own arguments: without this, an error raised in a worker of a process pool
+        # broke the pool instead of reaching the caller
+        return type(self), (self.path, self.message, self.line)
