@@ -68,6 +68,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchgesture.evaluate import PRF, precision_recall_f
+from torchgesture.features import FEATURE_KINDS
 from torchgesture.io._atomic import atomic_path
 from torchgesture.io.annotations import read_csv
 from torchgesture.io.spans import Span
@@ -269,10 +270,13 @@ TG_FACTORIES = {"tg": (GestureRetriever.default, {"contrast": True}),
 
 def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
                ablation: bool = True, tg_options: dict | None = None, variants: bool = True,
-               only: tuple[str, ...] | None = None, training_seeds: bool = True) -> dict:
+               only: tuple[str, ...] | None = None, training_seeds: bool = True,
+               peer_features: tuple[str, ...] = ()) -> dict:
     """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``
     (``variants``: also the :data:`TG_VARIANTS`; ``training_seeds``: also the :data:`TRAINING_SEEDS`;
-    ``only``: just these :data:`TG_FACTORIES` methods, no peers, no ablation, to refresh a saved run)."""
+    ``only``: just these :data:`TG_FACTORIES` methods, no peers, no ablation, to refresh a saved run;
+    ``peer_features``: the peers also read these ``GestureRetriever`` features, as ``"MASS <kind>"``
+    and ``"sDTW <kind>"``, besides the input of torchgesture's own features)."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
     row = {"label": label, "prf": {}, "tune": {}, "time": {}, "n_candidates": {}}
@@ -302,10 +306,20 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         run_tg(method)
 
     streams, durations, examples = peer_inputs(base, names)
-    for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
-        t0 = time.perf_counter()
-        cands = {n: fn(n, label, streams[n][0].double().numpy(), streams[n][1], examples) for n in names}
-        record(method, cands, durations, time.perf_counter() - t0)
+    inputs = {base.features: (streams, examples)}
+    for kind in peer_features:  # a user gives a peer whichever input it does best on
+        if kind not in inputs:
+            other = GestureRetriever.default(**{**(tg_options or {}), "contrast": False, "features": kind})
+            other_streams, _, other_examples = peer_inputs(other.fit(corpus, corpus / "examples.csv", label, region),
+                                                           names)
+            inputs[kind] = (other_streams, other_examples)
+    for kind, (peer_streams, peer_examples) in inputs.items():
+        for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
+            t0 = time.perf_counter()
+            cands = {n: fn(n, label, peer_streams[n][0].double().numpy(), peer_streams[n][1], peer_examples)
+                     for n in names}
+            record(method if kind == base.features else f"{method} {kind}", cands, durations,
+                   time.perf_counter() - t0)
 
     for method in TG_VARIANTS if variants else ():
         run_tg(method)
@@ -395,8 +409,15 @@ def variants_table(results: dict) -> str:
     return "\n".join(out)
 
 
+def peer_methods(rows: list[dict]) -> tuple[str, ...]:
+    """The end-to-end peers the rows hold: :data:`PEERS`, and the same on other inputs
+    (``"MASS kinematic"``, from ``run_target(peer_features=...)``)."""
+    return tuple(m for m in rows[0]["prf"] if m.split(" ", 1)[0] in PEERS) if rows else PEERS
+
+
 def _margin(rows: list[dict], method: str) -> float:
-    return _mean(rows, method) - max(_mean(rows, m) for m in PEERS)
+    """Mean search F of ``method`` minus that of the best peer on any input the rows hold."""
+    return _mean(rows, method) - max(_mean(rows, m) for m in peer_methods(rows))
 
 
 def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> tuple[bool, str]:
@@ -609,6 +630,10 @@ def main(argv=None) -> None:
     p.add_argument("--no-ablation", action="store_true", help="skip the kernel-only ablation")
     p.add_argument("--tg-options", type=json.loads, default=None,
                    help='JSON options for GestureRetriever.default(), e.g. \'{"sigma_factor": 2.0}\' (writes no docs)')
+    p.add_argument("--peer-features", nargs="+", default=[], choices=FEATURE_KINDS, metavar="KIND",
+                   help="also run the peers on these features of the region (angles, kinematic): margins are then "
+                        "over the best peer on any input, e.g. with --tg-options '{\"features\": \"kinematic\"}' "
+                        "--peer-features angles (writes no docs)")
     p.add_argument("--bandai-seeds", type=_seed_list, default="6-9", metavar="A-B|A,B,...",
                    help="also run the end-to-end methods on the Bandai-Namco corpora of these seeds ('' for none; "
                         "default 6-9: seeds 1-5 served to choose the learned retriever's settings)")
@@ -647,28 +672,31 @@ def main(argv=None) -> None:
         rows, inputs = [], {}
         for label, region in targets:
             rows.append(run_target(corpus, label, region, tune, search, not args.no_ablation, args.tg_options,
-                                   training_seeds=not args.quick))
+                                   training_seeds=not args.quick, peer_features=tuple(args.peer_features)))
             r = rows[-1]
             inputs[label] = r.pop("peer_inputs")
             print(f"{name} {label}: " + ", ".join(f"{m} F {v.f:.2f} ({r['time'][m]:.0f} s)"
                                                   for m, v in r["prf"].items()), file=sys.stderr, flush=True)
             results[name] = (title, rows)
-            if not (args.targets or args.tg_options):
+            if not (args.targets or args.tg_options or args.peer_features):
                 checkpoint()
         if name == "bandai" and not args.quick:
             t0 = time.perf_counter()
             sweep = exclusion_sweep(rows, inputs, corpus, tune, search)
             print(f"exclusion sweep {sweep} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
             checkpoint()
-        print(table(title, rows, E2E, ("MASS", "sDTW")) + "\n", flush=True)
+        peers = peer_methods(rows)
+        print(table(title, rows, E2E + tuple(m for m in peers if m not in E2E), peers) + "\n", flush=True)
         if not args.no_ablation:
             print(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) + "\n", flush=True)
     seeds = None
-    if "bandai" in results and args.bandai_seeds and not (args.quick or args.targets or args.tg_options):
+    if "bandai" in results and args.bandai_seeds and not (args.quick or args.targets or args.tg_options
+                                                          or args.peer_features):
         seeds = {0: results["bandai"][1], **seed_rows(args, [k for k in args.bandai_seeds if k != 0])}
         checkpoint(seeds=seeds)
         print(seeds_table(seeds) + "\n", flush=True)
-    if args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or len(results) < 2:
+    if (args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or args.peer_features
+            or len(results) < 2):
         return
     write_docs(results, machine, sweep, seeds, date=started)
 

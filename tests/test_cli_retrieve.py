@@ -75,6 +75,10 @@ def test_threshold_sessions_and_sigma(corpus, tmp_path, capsys):
     record = json.loads((tmp_path / "w.json").read_text())
     assert len(record["dim_weights"]) == 3 and sum(record["dim_weights"]) == pytest.approx(3, abs=1e-3)
     assert "consistency-weighted dimensions" in capsys.readouterr().out
+    assert retrieve(corpus, tmp_path / "k.csv", "--features", "kinematic", "--threshold", "0.5",
+                    "--sessions", "synth_002", "--summary", str(tmp_path / "k.json")) == 0
+    assert json.loads((tmp_path / "k.json").read_text())["features"] == "kinematic"
+    assert "kinematic features;" in capsys.readouterr().out
 
 
 def test_learned_encoder(corpus, tmp_path, capsys):

@@ -100,7 +100,9 @@ def test_config_layers_overrides_and_stage_hashes(tmp_path):
     # a key changes the digests of its stage and the later ones only
     base = config.stage_hashes(cfg)
     for key, value, stage in (("render_size", "96x72", 8), ("dbn_states", 8, 6), ("corpus_minutes", 5, 0),
-                              ("retrieval_sigma", 0.2, 3), ("gru_epochs", 2, 10), ("encoder_steps", 5, 11)):
+                              ("retrieval_sigma", 0.2, 3), ("gru_epochs", 2, 10), ("encoder_steps", 5, 11),
+                              # what the retriever reads changes the reduction and the prefilter too
+                              ("retrieval_features", "kinematic", 1), ("retrieval_velocity", True, 1)):
         changed = config.stage_hashes({**cfg, key: value})
         assert changed[:stage] == base[:stage] and all(a != b for a, b in zip(changed[stage:], base[stage:])), key
     with pytest.raises(SystemExit, match="unknown option --dbn-stats"):

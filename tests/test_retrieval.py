@@ -439,8 +439,10 @@ def test_forward_is_retrieve(tiny):
 # ------------------------------------------------------------------------------- real data
 
 
-def test_bandai_waves(bandai2, tmp_path):
-    """Right-hand waves among left-hand and two-hand waves of real mocap (joined clips)."""
+@pytest.mark.parametrize("features", ["angles", "kinematic"])
+def test_bandai_waves(bandai2, tmp_path, features):
+    """Right-hand waves among left-hand and two-hand waves of real mocap (joined clips), on the
+    angles and on their kinematic features."""
     from torchgesture.datasets.bandai import bandai_clips, join_clips
     from torchgesture.io.bvh import read_bvh
 
@@ -460,7 +462,7 @@ def test_bandai_waves(bandai2, tmp_path):
              kinds["wave-right-hand"][5], kinds["wave-left-hand"][2], kinds["wave-both-hands"][1]]
     truth = stream("search", mixed)
     examples = [e for e in examples if e.label == "wave_right"]
-    r = GestureRetriever.default().fit(tmp_path, examples, "wave_right", "hands")
+    r = GestureRetriever.default(features=features).fit(tmp_path, examples, "wave_right", "hands")
     prf = precision_recall_f(r.retrieve(["search"]), truth, "wave_right")
     assert prf.recall == 1.0 and prf.precision >= 0.5, prf
 
@@ -496,5 +498,36 @@ def test_feature_names_follow_the_features(tmp_path):
     with_velocity = GestureRetriever.default(velocity=True).fit(c, c / "examples.csv", "shake", "head")
     assert with_velocity.feature_names() == ["yaw", "pitch", "roll", "d_yaw", "d_pitch", "d_roll"]
     assert with_velocity.prefilter_.n_features_in_ == 6
+    kinematic = GestureRetriever.default(features="kinematic").fit(c, c / "examples.csv", "so_what", "hands")
+    assert kinematic.feature_names()[:4] == ["l_elbow_x", "l_elbow_y", "l_elbow_z", "l_wrist_x"]
+    assert len(kinematic.feature_names()) == 18 == kinematic.prefilter_.n_features_in_
+    head = GestureRetriever.default(features="kinematic", velocity=True).fit(c, c / "examples.csv", "shake", "head")
+    assert head.feature_names() == ["forward_x", "forward_y", "forward_z", "up_x", "up_y", "up_z",
+                                    "d_forward_x", "d_forward_y", "d_forward_z", "d_up_x", "d_up_y", "d_up_z"]
     with pytest.raises(RuntimeError, match="fit"):
         GestureRetriever.default().feature_names()
+    with pytest.raises(ValueError, match="features must be one of 'angles', 'kinematic', got 'positions'"):
+        GestureRetriever.default(features="positions")
+
+
+def test_kinematic_streams_and_a_given_normalizer(tmp_path):
+    """With features="kinematic" the searched stream is the z-normalised kinematic_features of the
+    angles; a normaliser given already fitted must match the features' dimensions (velocities
+    included)."""
+    from torchgesture.datasets.synthetic import make_corpus
+    from torchgesture.features import ZNorm, kinematic_features
+    from torchgesture.io import read_motion
+
+    c = tmp_path / "c"
+    make_corpus(c, minutes=2, seed=0)
+    r = GestureRetriever.default(features="kinematic").fit(c, c / "examples.csv", "so_what", "hands")
+    name = r.corpus_.names[0]
+    expected = kinematic_features(read_motion(r.corpus_.path(name)).region("hands").double(), "hands").float()
+    torch.testing.assert_close(r._region(name)[0], r.normalizer.transform(expected))
+    assert r.normalizer.mean_.shape == (18,)
+    given = GestureRetriever.default(features="kinematic", velocity=True, normalizer=ZNorm().fit([torch.randn(50, 12)]))
+    given.fit(c, c / "examples.csv", "shake", "head")  # head: 6 directions + 6 velocities
+    assert given.prefilter_.n_features_in_ == 12
+    wrong = GestureRetriever.default(normalizer=ZNorm().fit([torch.randn(50, 12)]))
+    with pytest.raises(ValueError, match="normalizer has 12 dimensions; the 'head' region's features have 3"):
+        wrong.fit(c, c / "examples.csv", "shake", "head")

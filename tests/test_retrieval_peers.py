@@ -175,3 +175,32 @@ def test_refresh_reruns_only_the_named_method(rp, tmp_path):
     assert row["prf"]["MASS"].f == 0.2 and row["time"]["MASS"] == 1.0 and "tg no contrast" not in row["prf"]
     assert list(saved["refreshed"]) == ["tg"]
     assert "rows of `tg` were rerun alone" in rp._refreshed_text(saved["refreshed"])
+
+
+def test_peers_on_another_input_and_the_margin_over_the_best_of_them(rp, tmp_path, monkeypatch):
+    """peer_features: the peers also read the kinematic features (the input a retriever with
+    features="kinematic" reads) and the margin is over the best peer on any input."""
+    from torchgesture.datasets.synthetic import make_corpus
+    from torchgesture.retrieval import GestureRetriever
+
+    rows = _rows({"tg": 0.7, "MASS": 0.5, "sDTW": 0.55, "MASS kinematic": 0.65, "MASS-seg": 0.9})
+    assert rp.peer_methods(rows) == ("MASS", "sDTW", "MASS kinematic")  # the kernel-only ablation is no peer
+    assert rp._margin(rows, "tg") == pytest.approx(0.05)
+
+    corpus = tmp_path / "c"
+    make_corpus(corpus, minutes=6, seed=0)
+    monkeypatch.setitem(rp.TG_FACTORIES, "tg learned", (GestureRetriever.default, {"contrast": False}))  # no training
+    tune, search = ["synth_002"], ["synth_003"]
+    row = rp.run_target(corpus, "so_what", "hands", tune, search, ablation=False, variants=False,
+                        training_seeds=False, peer_features=("angles", "kinematic"))
+    assert {"MASS", "sDTW", "MASS kinematic", "sDTW kinematic"} <= set(row["prf"]) and "MASS angles" not in row["prf"]
+    # the kinematic peers saw the z-normalised kinematic features, as a direct run does
+    kinematic = GestureRetriever.default(contrast=False, features="kinematic").fit(corpus, corpus / "examples.csv",
+                                                                                   "so_what", "hands")
+    streams, durations, examples = rp.peer_inputs(kinematic, tune + search)
+    assert examples[0].shape[1] == 18
+    cands = {n: rp.mass_candidates(n, "so_what", streams[n][0].double().numpy(), streams[n][1], examples)
+             for n in tune + search}
+    truth = rp.read_csv(corpus / "truth.csv")
+    _, direct, _ = rp.protocol(cands, durations, truth, "so_what", tune, search)
+    assert row["prf"]["MASS kinematic"] == direct

@@ -1,4 +1,4 @@
-"""Region features: corpus-wide z-normalisation and frame-rate conversion."""
+"""Region features: corpus-wide z-normalisation, frame-rate conversion and kinematic features."""
 from __future__ import annotations
 
 from typing import Iterable, Mapping
@@ -6,7 +6,7 @@ from typing import Iterable, Mapping
 import torch
 from torch import nn
 
-__all__ = ["ZNorm", "resample"]
+__all__ = ["ZNorm", "resample", "kinematic_features", "KinematicFeatures", "KINEMATIC_CHANNELS", "FEATURE_KINDS"]
 
 
 class ZNorm(nn.Module):
@@ -137,3 +137,86 @@ def _unwrap_degrees(x: torch.Tensor) -> torch.Tensor:
     d = torch.diff(x, dim=0)
     d = torch.remainder(d + 180.0, 360.0) - 180.0
     return torch.cat([x[:1], x[:1] + torch.cumsum(d, dim=0)], dim=0)
+
+
+#: What a retriever can read of a region: its Euler ``"angles"`` (the paper's features) or
+#: :func:`kinematic_features`.
+FEATURE_KINDS = ("angles", "kinematic")
+
+#: Column names of :func:`kinematic_features` per region.
+KINEMATIC_CHANNELS = {
+    "head": tuple(f"{axis}_{c}" for axis in ("forward", "up") for c in "xyz"),
+    "hands": tuple(f"{side}_{point}_{c}" for side in ("l", "r") for point in ("elbow", "wrist", "hand_back")
+                   for c in "xyz"),
+}
+
+
+def kinematic_features(x: torch.Tensor, region: str) -> torch.Tensor:
+    """A region's Euler angles as rotation-continuous vectors in the torso's canonical frame.
+
+    Euler angles jump near pitch ±90° (gimbal lock), where yaw and roll mix, and two angle
+    triples can put a limb in the same place. These features do neither:
+
+    - ``head``, ``(..., 3)`` → ``(..., 6)``: the directions the face points to (the head
+      frame's +Z) and the top of the head points to (+Y), the continuous 6-D form of a rotation;
+    - ``hands``, ``(..., 12)`` → ``(..., 18)``: per arm (left, then right), the elbow and wrist
+      positions by forward kinematics with unit bones from the shoulder, and the direction the
+      back of the hand faces (the forearm frame's +Y, up in the T-pose; it keeps the forearm's
+      twist, which the positions lose). The columns are :data:`KINEMATIC_CHANNELS`.
+
+    The angles are those of :mod:`torchgesture.rotations` (degrees, ``"YXZ"``; upper arms
+    relative to the torso, forearms relative to the upper arms, as ``docs/data-formats-motion.md``
+    defines). In the T-pose (all zeros) the left elbow is at ``+X`` (the character's left) and
+    the wrist at ``2X``; the right arm mirrors it. It is differentiable and batched over leading
+    dimensions; the output has the input's dtype.
+
+    >>> T_pose = torch.zeros(12)
+    >>> kinematic_features(T_pose, "hands").view(6, 3)  # l elbow, l wrist, l back, r elbow, ...
+    tensor([[ 1.,  0.,  0.],
+            [ 2.,  0.,  0.],
+            [ 0.,  1.,  0.],
+            [-1.,  0.,  0.],
+            [-2.,  0.,  0.],
+            [ 0.,  1.,  0.]])
+    >>> kinematic_features(torch.tensor([[90.0, 0.0, 0.0]]), "head").round(decimals=4)  # turned left
+    tensor([[1., 0., 0., 0., 1., 0.]])
+    """
+    from .rotations import euler_to_matrix
+
+    if region not in KINEMATIC_CHANNELS:
+        raise ValueError(f"unknown region {region!r}; expected one of {', '.join(sorted(KINEMATIC_CHANNELS))}")
+    angles = 3 * (1 if region == "head" else 4)
+    if x.ndim < 1 or x.shape[-1] != angles:
+        raise ValueError(f"the {region} region has {angles} angles in the last dimension, got shape {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise ValueError(f"kinematic_features needs floating-point angles, got {x.dtype}")
+    if region == "head":
+        R = euler_to_matrix(x)
+        return torch.cat([R[..., :, 2], R[..., :, 1]], -1)
+    out = []
+    for first, sign in ((0, 1.0), (6, -1.0)):  # the left arm points to +X in the T-pose, the right to -X
+        upper = euler_to_matrix(x[..., first:first + 3])
+        hand = upper @ euler_to_matrix(x[..., first + 3:first + 6])
+        elbow = sign * upper[..., :, 0]
+        out += [elbow, elbow + sign * hand[..., :, 0], hand[..., :, 1]]
+    return torch.cat(out, -1)
+
+
+class KinematicFeatures(nn.Module):
+    """Module form of :func:`kinematic_features` for one region.
+
+    >>> KinematicFeatures("hands")(torch.zeros(2, 100, 12)).shape
+    torch.Size([2, 100, 18])
+    """
+
+    def __init__(self, region: str):
+        super().__init__()
+        if region not in KINEMATIC_CHANNELS:
+            raise ValueError(f"unknown region {region!r}; expected one of {', '.join(sorted(KINEMATIC_CHANNELS))}")
+        self.region = region
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return kinematic_features(x, self.region)
+
+    def extra_repr(self) -> str:
+        return f"region={self.region!r}"

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 from ._lazy import lazy_exports
 
 _EXPORTS = {
-    "resample": ".features",
+    "resample": ".features", "kinematic_features": ".features",
     "forward_kinematics": ".io.bvh", "region_features": ".io.skeletons", "smplx_region_features": ".io.smplx",
     "lbg_vq": ".reduce", "collapse_runs": ".reduce", "temporal_reduction": ".reduce",
     "reduce_span": ".reduce", "original_span": ".reduce",
@@ -53,7 +53,7 @@ if TYPE_CHECKING:
         multiscale_dtak,
     )
     from .evaluate_synthesis import canonical_correlation, velocity_statistics  # noqa: F401
-    from .features import resample  # noqa: F401
+    from .features import kinematic_features, resample  # noqa: F401
     from .io.bvh import forward_kinematics  # noqa: F401
     from .io.skeletons import region_features  # noqa: F401
     from .io.smplx import smplx_region_features  # noqa: F401

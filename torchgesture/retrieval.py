@@ -42,7 +42,7 @@ from torch import nn
 from ._runtime import torch_threads
 from .errors import FormatError
 from .evaluate import PRF, pr_curve, precision_recall_f
-from .features import ZNorm, _unwrap_degrees
+from .features import FEATURE_KINDS, KINEMATIC_CHANNELS, ZNorm, _unwrap_degrees, kinematic_features
 from .io.session import HANDS_CHANNELS, HEAD_CHANNELS, REGION_DIMS, Corpus, Session
 from .io.spans import Span
 from .reduce import Reduction, TemporalReducer, original_span, reduce_span
@@ -481,6 +481,12 @@ class GestureRetriever(nn.Module):
             angles) to the angles, ``(T, 2D)`` features z-normalised together: finds gestures
             that are velocity bursts on a drifting posture (the synthetic nods and shakes), not
             a default (it loses real arm gestures; ``docs/retrieval.md``).
+        features: what the retriever reads of the region: ``"angles"`` (the paper's Euler angles,
+            the default) or ``"kinematic"`` (:func:`~torchgesture.features.kinematic_features`:
+            the hands as elbow and wrist positions and the directions the backs of the hands face,
+            18 dimensions; the head as its forward and up directions, 6), computed before
+            ``detrend_s`` and ``velocity``. With the learned retriever it raised the search F on
+            real arm gestures (``docs/learned-retrieval.md``).
         dim_weights: ``None`` (every dimension weighs 1 in the DTAK frame kernel) or
             ``"consistency"``: at :meth:`fit`, weigh each dimension by how much of its variance
             in the target's examples is motion rather than posture differences between them
@@ -518,7 +524,8 @@ class GestureRetriever(nn.Module):
                  normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = True,
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
-                 detrend_s: float | None = None, velocity: bool = False, dim_weights: str | None = None):
+                 detrend_s: float | None = None, velocity: bool = False, features: str = "angles",
+                 dim_weights: str | None = None):
         super().__init__()
         self.reducer = reducer
         self.segmenter = segmenter
@@ -544,6 +551,9 @@ class GestureRetriever(nn.Module):
         if not isinstance(velocity, bool):
             raise ValueError(f"velocity must be True or False, got {velocity!r}")
         self.velocity = velocity
+        if features not in FEATURE_KINDS:
+            raise ValueError(f"features must be one of {', '.join(map(repr, FEATURE_KINDS))}, got {features!r}")
+        self.features = features
         if dim_weights not in DIM_WEIGHT_RULES:
             raise ValueError(f"dim_weights must be one of {', '.join(map(repr, DIM_WEIGHT_RULES))}, "
                              f"got {dim_weights!r}")
@@ -597,8 +607,8 @@ class GestureRetriever(nn.Module):
 
     def feature_names(self) -> list[str]:
         """Names of the frame dimensions the fitted retriever compares (the prefilter's and the
-        dimension weights' order): the region's channels, then ``d_<channel>`` for their
-        velocities when ``velocity`` is set.
+        dimension weights' order): the region's channels (:data:`~torchgesture.features.KINEMATIC_CHANNELS`
+        with ``features="kinematic"``), then ``d_<channel>`` for their velocities when ``velocity`` is set.
 
         >>> from torchgesture.datasets.synthetic import make_corpus
         >>> corpus = getfixture("tmp_path") / "c"
@@ -608,16 +618,27 @@ class GestureRetriever(nn.Module):
         ['yaw', 'pitch', 'roll', 'd_yaw', 'd_pitch', 'd_roll']
         """
         self._check_fitted()
-        names = list(HEAD_CHANNELS if self.region_ == "head" else HANDS_CHANNELS)
+        if self.features == "kinematic":
+            names = list(KINEMATIC_CHANNELS[self.region_])
+        else:
+            names = list(HEAD_CHANNELS if self.region_ == "head" else HANDS_CHANNELS)
         return names + [f"d_{n}" for n in names] if self.velocity else names
 
     def _features(self, session: Session) -> torch.Tensor:
-        """The region's ``(T, D)`` angles, minus their moving average when ``detrend_s`` is set,
-        with their velocities appended (``(T, 2D)``) when ``velocity`` is."""
-        x = session.region(self.region_).to(torch.float32)
+        """The region's ``(T, D)`` angles (or their kinematic features), minus their moving average
+        when ``detrend_s`` is set, with their velocities appended (``(T, 2D)``) when ``velocity`` is."""
+        x = session.region(self.region_)
+        if self.features == "kinematic":
+            x = kinematic_features(x.to(torch.float64), self.region_)
+        x = x.to(torch.float32)
         if self.detrend_s is not None:
             x = _detrend(x, max(1, round(self.detrend_s * session.fps)))
         return torch.cat([x, _velocity(x, session.fps)], 1) if self.velocity else x
+
+    def _n_features(self, region: str) -> int:
+        """How many dimensions :meth:`_features` gives for ``region``."""
+        n = len(KINEMATIC_CHANNELS[region]) if self.features == "kinematic" else REGION_DIMS[region]
+        return 2 * n if self.velocity else n
 
     def _region(self, name: str) -> tuple[torch.Tensor, float]:
         """The session's z-normalised region ``(T, D)`` and fps (cached)."""
@@ -714,9 +735,9 @@ class GestureRetriever(nn.Module):
             if not data:
                 raise FormatError(self.corpus_.root, f"no session has a {region!r} region")
             self.normalizer.fit(data)
-        elif self.normalizer.mean_.numel() != REGION_DIMS[region]:
+        elif self.normalizer.mean_.numel() != self._n_features(region):
             raise ValueError(f"the given normalizer has {self.normalizer.mean_.numel()} dimensions; the {region!r} "
-                             f"region has {REGION_DIMS[region]}")
+                             f"region's features have {self._n_features(region)}")
 
         def extract(group: list[Span]) -> list[torch.Tensor]:
             out = []

@@ -39,6 +39,9 @@ STAGE_OF_PREFIX = {
     "retrieval": 3, "threshold": 3, "evaluate": 5, "dbn": 6, "synth": 7, "render": 8, "analyze": 9,
     "gru": 10, "encoder": 11,
 }
+#: Keys read before the stage their prefix names: what the retriever reads of the region also
+#: changes the reduction (stage 1) and the prefilter (stage 2).
+STAGE_OF_KEY = {"retrieval_velocity": 1, "retrieval_features": 1}
 N_STAGES = 12
 _KEY = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -85,7 +88,7 @@ def shell_value(value) -> str:
 
 
 def stage_of(key: str) -> int:
-    return STAGE_OF_PREFIX.get(key.split("_", 1)[0], 0)
+    return STAGE_OF_KEY.get(key, STAGE_OF_PREFIX.get(key.split("_", 1)[0], 0))
 
 
 def stage_hashes(config: dict) -> list[str]:

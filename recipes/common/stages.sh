@@ -87,7 +87,8 @@ retrieval_opts=(--region "$region" --examples "$corpus/examples.csv" --codes "$r
                 --max-gap "$reduce_max_gap" --start-step "$segment_start_step" --scales "$segment_scales"
                 --nu "$prefilter_nu" --target-accuracy "$prefilter_target_accuracy" --sigma "$retrieval_sigma"
                 --contrast "$retrieval_contrast" --warp-weight "$retrieval_warp_weight" --detrend "${reduce_detrend:-none}"
-                --velocity "$retrieval_velocity" --dim-weights "${retrieval_dim_weights:-none}")
+                --velocity "$retrieval_velocity" --features "${retrieval_features:-angles}"
+                --dim-weights "${retrieval_dim_weights:-none}")
 
 # ---------------------------------------------------------------------------- helpers
 # record (and print) what the running stage wrote
@@ -133,8 +134,8 @@ synthesis_session() {
   echo "$pick"
 }
 
-# `torchgesture retrieve` has options for sigma, the warp weight, contrast, detrending, velocity and dimension
-# weights; the other retrieval settings are its fixed defaults (the paper's), which stages 1-3 must then use as well
+# `torchgesture retrieve` has options for sigma, the warp weight, contrast, detrending, velocity, the features
+# and dimension weights; the other retrieval settings are its fixed defaults (the paper's), which stages 1-3 must then use as well
 check_retrieve_settings() {
   local bad=() key want
   for key in reduce_codes=32 reduce_max_gap=5 segment_start_step=5 segment_scales=30 prefilter_nu=0.05 \
@@ -158,7 +159,7 @@ retrieve_command() {
   if [ "$retrieval_contrast" = true ]; then retrieve_cmd+=(--contrast); else retrieve_cmd+=(--no-contrast); fi
   if [ "${reduce_detrend:-none}" != none ]; then retrieve_cmd+=(--detrend "$reduce_detrend"); fi
   if [ "$retrieval_velocity" = true ]; then retrieve_cmd+=(--velocity); fi
-  retrieve_cmd+=(--dim-weights "${retrieval_dim_weights:-none}")
+  retrieve_cmd+=(--features "${retrieval_features:-angles}" --dim-weights "${retrieval_dim_weights:-none}")
 }
 
 # ---------------------------------------------------------------------------- stages

@@ -110,6 +110,8 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detrend", type=_detrend, default=None, help="seconds of moving average removed first")
     p.add_argument("--velocity", choices=("true", "false"), default="false",
                    help="append the angles' velocities to them as features")
+    p.add_argument("--features", choices=("angles", "kinematic"), default="angles",
+                   help="what the retriever compares: the region's Euler angles or their kinematic features")
     p.add_argument("--dim-weights", choices=("none", "consistency"), default="none",
                    help="weigh the DTAK kernel's dimensions by their consistency in the examples")
 
@@ -119,7 +121,7 @@ def retriever_options(args) -> dict:
     return {"sigma": args.sigma, "n_codes": args.codes, "max_gap": args.max_gap, "start_step": args.start_step,
             "n_scales": args.scales, "nu": args.nu, "target_accuracy": args.target_accuracy,
             "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend,
-            "velocity": args.velocity == "true",
+            "velocity": args.velocity == "true", "features": args.features,
             "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
 
 
@@ -207,7 +209,7 @@ def step_tune(args) -> None:
 def tune_one(args, gesture: str, path: Path) -> None:
     r = fitted(args, gesture)
     policy = str(args.policy)
-    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity,
+    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity, "features": r.features,
            "dim_weights": None if r.dim_weights_ is None else r.dim_weights_.tolist(),
            "examples_threshold": r.default_threshold_, "loo_scores": r.loo_scores_.tolist()}
     if policy == "cv":

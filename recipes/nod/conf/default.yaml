@@ -27,6 +27,8 @@ retrieval_contrast: true      # reject segments closer to another gesture's exam
 retrieval_warp_weight: 0      # DTAK weight of the warping steps: 0 (retrieve's default) .. 1 (Zhou's DTAK)
 retrieval_velocity: true      # the angles' velocities appended as features: nods and shakes are velocity
                               # bursts; far more precise on the synthetic head (docs/dbn.md)
+retrieval_features: angles    # angles | kinematic: elbow/wrist positions and hand backs (hands), forward/up (head);
+                              # kinematic helped the learned retriever on real arm gestures (docs/learned-retrieval.md)
 retrieval_dim_weights: none   # none | consistency: weigh the DTAK kernel's dimensions by their
                               # consistency in the examples (retrieve --dim-weights; docs/retrieval.md)
 threshold: cv                 # cv (k-fold CV on the tune sessions) | examples | a number

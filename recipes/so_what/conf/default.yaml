@@ -26,6 +26,8 @@ retrieval_sigma: median       # DTAK kernel width: a number (the paper's 0.1) or
 retrieval_contrast: true      # reject segments closer to another gesture's examples (retrieve's default: on)
 retrieval_warp_weight: 0      # DTAK weight of the warping steps: 0 (retrieve's default) .. 1 (Zhou's DTAK)
 retrieval_velocity: false     # append the angles' velocities as features (the head recipes do)
+retrieval_features: angles    # angles | kinematic: elbow/wrist positions and hand backs (hands), forward/up (head);
+                              # kinematic helped the learned retriever on real arm gestures (docs/learned-retrieval.md)
 retrieval_dim_weights: none   # none | consistency: weigh the DTAK kernel's dimensions by their
                               # consistency in the examples (retrieve --dim-weights; docs/retrieval.md)
 threshold: cv                 # cv (k-fold CV on the tune sessions) | examples | a number
