@@ -86,10 +86,13 @@ BANDAI_TARGETS = ["wave_both", "wave_left", "wave_right", "bye", "byebye", "guid
 SYNTH_TARGETS = [("nod", "head"), ("shake", "head"), ("so_what", "hands"), ("to_fro", "hands"), ("regress", "hands")]
 #: the end-to-end methods and the kernel-only ablation (``tg`` is shared); ``tg learned`` is
 #: ``retrieve --encoder-steps`` (a frame encoder trained from the examples, docs/learned-retrieval.md)
-E2E = ("tg", "tg no contrast", "tg learned", "MASS", "sDTW")
+E2E = ("tg", "tg no contrast", "tg learned", "MASS", "sDTW", "MASS kinematic", "sDTW kinematic")
 #: the torchgesture configurations whose margin over the better peer the verdict reports
 TG_METHODS = ("tg", "tg learned")
 PEERS = ("MASS", "sDTW")
+#: The peers' other input: a user gives MASS and sDTW whichever input they do best on, and
+#: ``tg learned`` reads the hands' kinematic features, so the peers read them too.
+PEER_FEATURES = ("kinematic",)
 ABLATION = ("tg no contrast", "MASS-seg", "DTW-seg")
 #: the learned retriever again with other training seeds (``learned_retriever(seed=k)`` trains its
 #: encoders from seeds k and k + 1; the default is 0): how much of its margin is one draw's luck
@@ -271,12 +274,12 @@ TG_FACTORIES = {"tg": (GestureRetriever.default, {"contrast": True}),
 def run_target(corpus: Path, label: str, region: str, tune: list[str], search: list[str],
                ablation: bool = True, tg_options: dict | None = None, variants: bool = True,
                only: tuple[str, ...] | None = None, training_seeds: bool = True,
-               peer_features: tuple[str, ...] = ()) -> dict:
+               peer_features: tuple[str, ...] = PEER_FEATURES) -> dict:
     """Every method on one target: ``{"prf": {method: PRF}, "tune": {...}, "time": {method: s}, ...}``
     (``variants``: also the :data:`TG_VARIANTS`; ``training_seeds``: also the :data:`TRAINING_SEEDS`;
     ``only``: just these :data:`TG_FACTORIES` methods, no peers, no ablation, to refresh a saved run;
-    ``peer_features``: the peers also read these ``GestureRetriever`` features, as ``"MASS <kind>"``
-    and ``"sDTW <kind>"``, besides the input of torchgesture's own features)."""
+    ``peer_features``: the peers read these ``GestureRetriever`` features too, as ``"MASS <kind>"``
+    and ``"sDTW <kind>"``, besides the angles, as ``"MASS"`` and ``"sDTW"``)."""
     truth = read_csv(corpus / "truth.csv")
     names = tune + search
     row = {"label": label, "prf": {}, "tune": {}, "time": {}, "n_candidates": {}}
@@ -306,20 +309,17 @@ def run_target(corpus: Path, label: str, region: str, tune: list[str], search: l
         run_tg(method)
 
     streams, durations, examples = peer_inputs(base, names)
-    inputs = {base.features: (streams, examples)}
-    for kind in peer_features:  # a user gives a peer whichever input it does best on
-        if kind not in inputs:
+    for kind in dict.fromkeys(("angles", *peer_features)):  # a user gives a peer whichever input it does best on
+        peer_streams, peer_examples = streams, examples
+        if kind != base.features_:
             other = GestureRetriever.default(**{**(tg_options or {}), "contrast": False, "features": kind})
-            other_streams, _, other_examples = peer_inputs(other.fit(corpus, corpus / "examples.csv", label, region),
-                                                           names)
-            inputs[kind] = (other_streams, other_examples)
-    for kind, (peer_streams, peer_examples) in inputs.items():
+            peer_streams, _, peer_examples = peer_inputs(other.fit(corpus, corpus / "examples.csv", label, region),
+                                                         names)
         for method, fn in (("MASS", mass_candidates), ("sDTW", sdtw_candidates)):
             t0 = time.perf_counter()
             cands = {n: fn(n, label, peer_streams[n][0].double().numpy(), peer_streams[n][1], peer_examples)
                      for n in names}
-            record(method if kind == base.features else f"{method} {kind}", cands, durations,
-                   time.perf_counter() - t0)
+            record(method if kind == "angles" else f"{method} {kind}", cands, durations, time.perf_counter() - t0)
 
     for method in TG_VARIANTS if variants else ():
         run_tg(method)
@@ -424,12 +424,14 @@ def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> t
     """Whether a torchgesture configuration beats both end-to-end peers by ≥ 0.1 mean F on the
     Bandai-Namco streams: on the mean over the corpus seeds when there are several (the steadier
     figure; one seed's bye/byebye/guide F rests on 4–5 clips each), else on the one corpus."""
-    mean = {m: _mean(bandai, m) for m in E2E}
+    mean = {m: _mean(bandai, m) for m in E2E if m in bandai[0]["prf"]}
+    kinematic = (f" on the angles and {mean['MASS kinematic']:.3f} and {mean['sDTW kinematic']:.3f} on the kinematic "
+                 "features" if "MASS kinematic" in mean else "")
     one = (f"On the corpus of seed 0 ({len(bandai)} targets) the mean search F is {mean['tg']:.3f} for torchgesture's "
            f"default (warp weight 0, contrast; {mean['tg no contrast']:.3f} without contrast) and {mean['tg learned']:.3f} "
            f"with the learned frame encoder (`--encoder-steps {DEFAULT_STEPS}`), against {mean['MASS']:.3f} for STUMPY "
-           f"MASS and {mean['sDTW']:.3f} for subsequence DTW (dtaidistance), end to end: margins of "
-           f"{_margin(bandai, 'tg'):+.3f} and {_margin(bandai, 'tg learned'):+.3f} over the better peer.")
+           f"MASS and {mean['sDTW']:.3f} for subsequence DTW (dtaidistance){kinematic}, end to end: margins of "
+           f"{_margin(bandai, 'tg'):+.3f} and {_margin(bandai, 'tg learned'):+.3f} over the best peer.")
     if not seeds or len(seeds) < 2:
         margin = max(_margin(bandai, m) for m in TG_METHODS)
         met = margin >= 0.1
@@ -487,7 +489,8 @@ def _seed_names(seeds) -> str:
 
 def seeds_table(seeds: dict[int, list[dict]]) -> str:
     """Mean search F per corpus seed and method, the margins, then the mean ± sd over the seeds."""
-    methods = E2E
+    rows = [r for rs in seeds.values() for r in rs]
+    methods = tuple(m for m in E2E if all(m in r["prf"] for r in rows))  # older saved runs lack some peers
     out = ["| corpus seed | " + " | ".join(f"F {m}" for m in methods) + " | "
            + " | ".join(f"margin {m}" for m in TG_METHODS) + " |", "|---|" + "---|" * (len(methods) + len(TG_METHODS))]
     f = {m: [] for m in methods + tuple(f"margin {t}" for t in TG_METHODS)}
@@ -515,6 +518,30 @@ def _mean_tune(rows, m):
     return float(np.mean([r["tune"][m].f for r in rows]))
 
 
+def _run_target_call(call: dict) -> dict:
+    return run_target(**call)
+
+
+def _one_thread_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def run_targets(calls: list[dict], jobs: int = 1):
+    """``run_target(**call)`` for every call, in order: in this process, or on ``jobs`` worker
+    processes (one torch thread each; the targets are independent)."""
+    if jobs <= 1:
+        for call in calls:
+            yield run_target(**call)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawned, not forked: this process has started numba's OpenMP threads, which a fork breaks
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_one_thread_worker) as pool:
+        yield from pool.map(_run_target_call, calls)
+
+
 def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
     """The end-to-end methods on the Bandai-Namco corpus of every seed in ``seeds`` (built in
     ``--work`` when missing; no ablation, no variants)."""
@@ -527,8 +554,10 @@ def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
             build_bandai_corpus(corpus, args.bandai_root, seed=seed)
         tune, search = _bandai_split(corpus)
         rows = []
-        for label in BANDAI_TARGETS:
-            rows.append(run_target(corpus, label, "hands", tune, search, ablation=False, variants=False))
+        calls = [{"corpus": corpus, "label": label, "region": "hands", "tune": tune, "search": search,
+                  "ablation": False, "variants": False} for label in BANDAI_TARGETS]
+        for label, row in zip(BANDAI_TARGETS, run_targets(calls, getattr(args, "jobs", 1))):
+            rows.append(row)
             rows[-1].pop("peer_inputs")
             print(f"bandai seed {seed} {label}: " + ", ".join(f"{m} F {v.f:.2f}" for m, v in rows[-1]["prf"].items()),
                   file=sys.stderr, flush=True)
@@ -630,13 +659,15 @@ def main(argv=None) -> None:
     p.add_argument("--no-ablation", action="store_true", help="skip the kernel-only ablation")
     p.add_argument("--tg-options", type=json.loads, default=None,
                    help='JSON options for GestureRetriever.default(), e.g. \'{"sigma_factor": 2.0}\' (writes no docs)')
-    p.add_argument("--peer-features", nargs="+", default=[], choices=FEATURE_KINDS, metavar="KIND",
-                   help="also run the peers on these features of the region (angles, kinematic): margins are then "
-                        "over the best peer on any input, e.g. with --tg-options '{\"features\": \"kinematic\"}' "
-                        "--peer-features angles (writes no docs)")
+    p.add_argument("--peer-features", nargs="*", default=list(PEER_FEATURES), choices=FEATURE_KINDS, metavar="KIND",
+                   help="the peers' inputs besides the angles (default: kinematic; margins are over the best peer "
+                        "on any input; another value writes no docs)")
     p.add_argument("--bandai-seeds", type=_seed_list, default="6-9", metavar="A-B|A,B,...",
                    help="also run the end-to-end methods on the Bandai-Namco corpora of these seeds ('' for none; "
                         "default 6-9: seeds 1-5 served to choose the learned retriever's settings)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="score the targets of a corpus on N worker processes (default 1: this process); the "
+                        "timings then overlap")
     p.add_argument("--no-write", action="store_true", help="print the tables only")
     p.add_argument("--from-cache", action="store_true",
                    help="rewrite the docs from the rows the last full (or --quick) run saved in --work, no scoring")
@@ -644,6 +675,7 @@ def main(argv=None) -> None:
                    help="rerun only these torchgesture methods (e.g. 'tg learned' after changing it) on every corpus "
                         "of the saved full run, keep the other rows, save, rewrite the docs")
     args = p.parse_args(argv)
+    other_peers = tuple(args.peer_features) != PEER_FEATURES
     cache = args.work / ("peers_rows_quick.pkl" if args.quick else "peers_rows.pkl")
     if args.from_cache or args.refresh:
         with open(cache, "rb") as f:
@@ -670,15 +702,16 @@ def main(argv=None) -> None:
 
     for name, title, corpus, tune, search, targets in _corpora(args):
         rows, inputs = [], {}
-        for label, region in targets:
-            rows.append(run_target(corpus, label, region, tune, search, not args.no_ablation, args.tg_options,
-                                   training_seeds=not args.quick, peer_features=tuple(args.peer_features)))
-            r = rows[-1]
+        calls = [{"corpus": corpus, "label": label, "region": region, "tune": tune, "search": search,
+                  "ablation": not args.no_ablation, "tg_options": args.tg_options, "training_seeds": not args.quick,
+                  "peer_features": tuple(args.peer_features)} for label, region in targets]
+        for (label, _), r in zip(targets, run_targets(calls, args.jobs)):
+            rows.append(r)
             inputs[label] = r.pop("peer_inputs")
             print(f"{name} {label}: " + ", ".join(f"{m} F {v.f:.2f} ({r['time'][m]:.0f} s)"
                                                   for m, v in r["prf"].items()), file=sys.stderr, flush=True)
             results[name] = (title, rows)
-            if not (args.targets or args.tg_options or args.peer_features):
+            if not (args.targets or args.tg_options or other_peers):
                 checkpoint()
         if name == "bandai" and not args.quick:
             t0 = time.perf_counter()
@@ -691,11 +724,11 @@ def main(argv=None) -> None:
             print(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) + "\n", flush=True)
     seeds = None
     if "bandai" in results and args.bandai_seeds and not (args.quick or args.targets or args.tg_options
-                                                          or args.peer_features):
+                                                          or other_peers):
         seeds = {0: results["bandai"][1], **seed_rows(args, [k for k in args.bandai_seeds if k != 0])}
         checkpoint(seeds=seeds)
         print(seeds_table(seeds) + "\n", flush=True)
-    if (args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or args.peer_features
+    if (args.quick or args.targets or args.no_ablation or args.no_write or args.tg_options or other_peers
             or len(results) < 2):
         return
     write_docs(results, machine, sweep, seeds, date=started)
@@ -715,8 +748,10 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   median DTAK, to another gesture's examples is dropped —, suppression).
   **tg no contrast**: the same with `contrast=False`.
 - **tg learned**: `torchgesture.models.encoder.learned_retriever()` (`retrieve --encoder-steps
-  60`): the same pipeline without contrast, scoring a segment by the mean of four DTAK (warp
-  weight 0): on the raw angles, on the raw angles with the examples' consistency weights per
+  60`): the same pipeline without contrast, on the hands' [kinematic
+  features](data-formats-motion.md#kinematic-features) (elbow and wrist positions and hand backs,
+  18-D; the head's angles), scoring a segment by the mean of four DTAK (warp
+  weight 0): on the raw features, on the raw features with the examples' consistency weights per
   dimension (each σ by the median rule on its frames), and on the embeddings (σ = 0.5) of two
   small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
   weighted frames of the target's examples against prefilter-passing windows of the unlabelled
@@ -739,6 +774,10 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   (`sqrt(cost) / m_e`); median over examples at each end; the same exclusion-zone suppression over
   the ends; a kept end's start is the median over the examples of the start of their best warping
   path ending there (`matching_function_startpoint`); score = −distance.
+- **MASS kinematic**, **sDTW kinematic**: the same two peers on the z-normalised [kinematic
+  features](data-formats-motion.md#kinematic-features) of the region instead of its angles (the
+  input `tg learned` reads for the hands). A user would give a peer whichever input it does best
+  on, so every margin is over the best of the four peers.
 
 **Ablation** — kernel only, *given torchgesture's segments and prefilter* (against tg no contrast): MASS and DTW score
 torchgesture's own reduced streams, multi-scale segments and prefilter survivors
@@ -756,12 +795,14 @@ example spans (`examples.csv`, the target's label only; contrast also uses the o
 
 
 def _summary(results: dict) -> str:
-    out = [("| corpus | targets | F tg | F tg no contrast | F tg learned | F MASS | F sDTW | margin tg / tg learned "
-            "− best peer | ablation: F MASS-seg / DTW-seg |"), "|---|---|---|---|---|---|---|---|---|"]
+    out = [("| corpus | targets | F tg | F tg no contrast | F tg learned | F MASS / sDTW, angles | F MASS / sDTW, "
+            "kinematic | margin tg / tg learned − best peer | ablation: F MASS-seg / DTW-seg |"),
+           "|---|---|---|---|---|---|---|---|---|"]
     for title, rows in results.values():
         m = {k: _mean(rows, k) for k in E2E + ABLATION}
         out.append(f"| {title} | {len(rows)} | {m['tg']:.3f} | {m['tg no contrast']:.3f} | {m['tg learned']:.3f} "
-                   f"| {m['MASS']:.3f} | {m['sDTW']:.3f} | {_margin(rows, 'tg'):+.3f} / {_margin(rows, 'tg learned'):+.3f} "
+                   f"| {m['MASS']:.3f} / {m['sDTW']:.3f} | {m['MASS kinematic']:.3f} / {m['sDTW kinematic']:.3f} "
+                   f"| {_margin(rows, 'tg'):+.3f} / {_margin(rows, 'tg learned'):+.3f} "
                    f"| {m['MASS-seg']:.3f} / {m['DTW-seg']:.3f} |")
     return "\n".join(out)
 
@@ -771,7 +812,7 @@ def _losses(rows: list[dict]) -> str:
     parts = []
     for r in rows:
         f = {m: r["prf"][m].f for m in E2E}
-        best = max(PEERS, key=lambda m: f[m])
+        best = max(peer_methods([r]), key=lambda m: f[m])
         parts.append(f"{r['label']} {f['tg']:.2f} / {f['tg learned']:.2f} vs {best} {f[best]:.2f}")
     return "; ".join(parts)
 
@@ -866,7 +907,8 @@ The same end-to-end protocol on {len(seeds)} Bandai-Namco corpora built with see
 shuffled over other tune and search streams; seed 0 is the corpus of the tables above). One
 corpus's bye, byebye and guide F rest on 4–5 search clips each, so a single seed moves a mean F by
 several hundredths; the mean over the seeds is what the verdict uses. Mean search F over the 6
-targets per seed; margin = F − the better of MASS and sDTW on that seed; then the per-target mean
+targets per seed; margin = F − the best of MASS and sDTW, on the angles or the kinematic features, on
+that seed; then the per-target mean
 over the seeds.
 
 {seeds_table(seeds)}"""
@@ -925,7 +967,7 @@ def write_docs(results: dict, machine: str, sweep: dict | None = None, seeds: di
     bandai = results.get("bandai", ("", []))[1]
     met, words = verdict(bandai, seeds)
     today = date or datetime.date.today().isoformat()
-    e2e = "\n\n".join(table(title, rows, E2E, ("MASS", "sDTW")) for title, rows in results.values())
+    e2e = "\n\n".join(table(title, rows, E2E, peer_methods(rows)) for title, rows in results.values())
     abl = "\n\n".join(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) for title, rows in results.values())
     totals = "\n".join(f"- {title}: " + ", ".join(f"{m} {sum(r['time'][m] for r in rows):.0f} s"
                                                    for m in E2E + ABLATION[1:] + tuple(TG_VARIANTS))

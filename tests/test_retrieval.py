@@ -506,8 +506,17 @@ def test_feature_names_follow_the_features(tmp_path):
                                     "d_forward_x", "d_forward_y", "d_forward_z", "d_up_x", "d_up_y", "d_up_z"]
     with pytest.raises(RuntimeError, match="fit"):
         GestureRetriever.default().feature_names()
-    with pytest.raises(ValueError, match="features must be one of 'angles', 'kinematic', got 'positions'"):
+    with pytest.raises(ValueError, match="features must be one of 'angles', 'kinematic' or a mapping"):
         GestureRetriever.default(features="positions")
+    # one kind per region: a region not named reads its angles
+    per_region = GestureRetriever.default(features={"hands": "kinematic"})
+    assert per_region.fit(c, c / "examples.csv", "so_what", "hands").features_ == "kinematic"
+    assert len(per_region.feature_names()) == 18
+    assert per_region.fit(c, c / "examples.csv", "shake", "head").features_ == "angles"
+    assert per_region.feature_names() == ["yaw", "pitch", "roll"]
+    for bad in ({"legs": "kinematic"}, {"hands": "positions"}):
+        with pytest.raises(ValueError, match="a mapping of regions"):
+            GestureRetriever.default(features=bad)
 
 
 def test_kinematic_streams_and_a_given_normalizer(tmp_path):

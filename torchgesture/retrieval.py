@@ -485,8 +485,9 @@ class GestureRetriever(nn.Module):
             the default) or ``"kinematic"`` (:func:`~torchgesture.features.kinematic_features`:
             the hands as elbow and wrist positions and the directions the backs of the hands face,
             18 dimensions; the head as its forward and up directions, 6), computed before
-            ``detrend_s`` and ``velocity``. With the learned retriever it raised the search F on
-            real arm gestures (``docs/learned-retrieval.md``).
+            ``detrend_s`` and ``velocity``; or one of them per region, ``{"hands": "kinematic"}``
+            (a region not named reads its angles). With the learned retriever the kinematic hands
+            raised the search F on real arm gestures (``docs/learned-retrieval.md``).
         dim_weights: ``None`` (every dimension weighs 1 in the DTAK frame kernel) or
             ``"consistency"``: at :meth:`fit`, weigh each dimension by how much of its variance
             in the target's examples is motion rather than posture differences between them
@@ -496,6 +497,7 @@ class GestureRetriever(nn.Module):
 
     Attributes (after :meth:`fit`):
         label_, region_: the target gesture and its region.
+        features_: what is read of the region, ``"angles"`` or ``"kinematic"``.
         examples_: the target's example spans; ``example_lengths_`` their reduced lengths.
         contrast_labels_: the contrast gestures in use.
         prefilter_: the fitted :class:`~torchgesture.prefilter.OneClassPrefilter`.
@@ -551,9 +553,12 @@ class GestureRetriever(nn.Module):
         if not isinstance(velocity, bool):
             raise ValueError(f"velocity must be True or False, got {velocity!r}")
         self.velocity = velocity
-        if features not in FEATURE_KINDS:
-            raise ValueError(f"features must be one of {', '.join(map(repr, FEATURE_KINDS))}, got {features!r}")
-        self.features = features
+        kinds = features.values() if isinstance(features, Mapping) else [features]
+        if (any(k not in FEATURE_KINDS for k in kinds)
+                or isinstance(features, Mapping) and not set(features) <= set(REGION_DIMS)):
+            raise ValueError(f"features must be one of {', '.join(map(repr, FEATURE_KINDS))} or a mapping of "
+                             f"regions ({', '.join(REGION_DIMS)}) to them, got {features!r}")
+        self.features = dict(features) if isinstance(features, Mapping) else features
         if dim_weights not in DIM_WEIGHT_RULES:
             raise ValueError(f"dim_weights must be one of {', '.join(map(repr, DIM_WEIGHT_RULES))}, "
                              f"got {dim_weights!r}")
@@ -618,7 +623,7 @@ class GestureRetriever(nn.Module):
         ['yaw', 'pitch', 'roll', 'd_yaw', 'd_pitch', 'd_roll']
         """
         self._check_fitted()
-        if self.features == "kinematic":
+        if self.features_ == "kinematic":
             names = list(KINEMATIC_CHANNELS[self.region_])
         else:
             names = list(HEAD_CHANNELS if self.region_ == "head" else HANDS_CHANNELS)
@@ -628,7 +633,7 @@ class GestureRetriever(nn.Module):
         """The region's ``(T, D)`` angles (or their kinematic features), minus their moving average
         when ``detrend_s`` is set, with their velocities appended (``(T, 2D)``) when ``velocity`` is."""
         x = session.region(self.region_)
-        if self.features == "kinematic":
+        if self.features_ == "kinematic":
             x = kinematic_features(x.to(torch.float64), self.region_)
         x = x.to(torch.float32)
         if self.detrend_s is not None:
@@ -637,7 +642,7 @@ class GestureRetriever(nn.Module):
 
     def _n_features(self, region: str) -> int:
         """How many dimensions :meth:`_features` gives for ``region``."""
-        n = len(KINEMATIC_CHANNELS[region]) if self.features == "kinematic" else REGION_DIMS[region]
+        n = len(KINEMATIC_CHANNELS[region]) if self.features_ == "kinematic" else REGION_DIMS[region]
         return 2 * n if self.velocity else n
 
     def _region(self, name: str) -> tuple[torch.Tensor, float]:
@@ -708,6 +713,7 @@ class GestureRetriever(nn.Module):
         self.corpus_ = corpus if isinstance(corpus, Corpus) else Corpus(corpus)
         spans, where = _read_spans(examples, "examples")
         self.label_, self.region_ = label, region
+        self.features_ = self.features.get(region, "angles") if isinstance(self.features, dict) else self.features
         self._streams.clear(), self._reductions.clear(), self._scores.clear()
         self.threshold_fit_ = None
         target = [s for s in spans if s.label == label]

@@ -209,7 +209,7 @@ def step_tune(args) -> None:
 def tune_one(args, gesture: str, path: Path) -> None:
     r = fitted(args, gesture)
     policy = str(args.policy)
-    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity, "features": r.features,
+    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity, "features": r.features_,
            "dim_weights": None if r.dim_weights_ is None else r.dim_weights_.tolist(),
            "examples_threshold": r.default_threshold_, "loo_scores": r.loo_scores_.tolist()}
     if policy == "cv":

@@ -60,12 +60,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--velocity", action="store_true",
                         help="append the angles' velocities to them as features (finds velocity bursts on a "
                              "drifting posture; off by default, see docs/retrieval.md)")
-    parser.add_argument("--features", choices=("angles", "kinematic"), default="angles",
-                        help="what is compared: angles (the region's Euler angles, the paper's; default) or "
-                             "kinematic (hands: elbow and wrist positions and the directions the backs of the "
-                             "hands face, by forward kinematics; head: its forward and up directions). With "
-                             "--encoder-steps, kinematic raised the search F on real arm gestures "
-                             "(docs/learned-retrieval.md)")
+    parser.add_argument("--features", choices=("angles", "kinematic"), default=None,
+                        help="what is compared: angles (the region's Euler angles, the paper's) or kinematic "
+                             "(hands: elbow and wrist positions and the directions the backs of the hands face, "
+                             "by forward kinematics; head: its forward and up directions). Default angles, and "
+                             "kinematic for the hands with --encoder-steps (it raised the search F on real arm "
+                             "gestures, docs/learned-retrieval.md)")
     parser.add_argument("--dim-weights", choices=("none", "consistency"), default=None,
                         help="weigh each dimension in the DTAK frame kernel: consistency = by how much of its "
                              "variance in the examples is motion rather than posture differences between them "
@@ -145,8 +145,9 @@ def run(args) -> int:
         if missing:
             raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
                               f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
-    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity,
-               "features": args.features}
+    options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity}
+    if args.features is not None:  # else each retriever's default
+        options["features"] = args.features
     if args.dim_weights is not None:  # else each retriever's default
         options["dim_weights"] = None if args.dim_weights == "none" else args.dim_weights
     if args.warp_weight is not None:
@@ -211,7 +212,7 @@ def run(args) -> int:
         summary = {"gesture": args.gesture, "region": args.region, "threshold": threshold,
                    "threshold_source": retriever.threshold_source, "sigma": float(retriever.sigma_),
                    "warp_weight": warp, "encoder_steps": args.encoder_steps, "early_stopping": args.early_stopping,
-                   "velocity": retriever.velocity, "features": retriever.features, "dim_weights": None if retriever.dim_weights_ is None
+                   "velocity": retriever.velocity, "features": retriever.features_, "dim_weights": None if retriever.dim_weights_ is None
                    else [round(w, 4) for w in retriever.dim_weights_.tolist()],
                    "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
@@ -219,7 +220,7 @@ def run(args) -> int:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
-          f"warp weight {warp:g}; {'kinematic features; ' if retriever.features == 'kinematic' else ''}"
+          f"warp weight {warp:g}; {'kinematic features; ' if retriever.features_ == 'kinematic' else ''}"
           f"{'consistency-weighted dimensions; ' if retriever.dim_weights_ is not None else ''}"
           f"contrast {'on' if contrast else 'off'}; "
           f"{f'learned encoder ({args.encoder_steps} steps{_stopped(retriever)}); ' if args.encoder_steps else ''}"

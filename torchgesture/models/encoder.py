@@ -52,6 +52,7 @@ __all__ = [
     "EncoderTraining",
     "FrameEncoder",
     "HeldOutCheck",
+    "LEARNED_FEATURES",
     "LearnedAligner",
     "attach_encoder",
     "learned_retriever",
@@ -841,30 +842,39 @@ class LearnedAligner(nn.Module):
                 + (", early_stopping=True" if self.early_stopping else ""))
 
 
+#: What :func:`learned_retriever` reads of each region by default: the arms' kinematic features
+#: (``docs/learned-retrieval.md``, session 16), the head's angles.
+LEARNED_FEATURES = {"hands": "kinematic", "head": "angles"}
+
+
 def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int = 2, raw_weight: float = 0.5,
                       contrast: bool = False, encoder_options: dict | None = None,
-                      dim_weights: str | None = "consistency", **options):
+                      dim_weights: str | None = "consistency", features=None, **options):
     """:meth:`GestureRetriever.default(**options) <torchgesture.retrieval.GestureRetriever.default>`
     with a :class:`LearnedAligner` (its warp weight; the raw-angle σ still from the ``sigma`` rule)
     in the aligner slot; ``encoder_options`` go to the :class:`LearnedAligner` (``encoder_sigma``,
     ``keep_unweighted``, and :func:`train_encoder`'s ``dim``, ``gamma``, ...).
 
-    Two defaults differ from the plain retriever's, both chosen on the development corpora and
+    Three defaults differ from the plain retriever's, each chosen on the development corpora and
     confirmed on held-out ones (``docs/learned-retrieval.md``):
 
     - contrast is off: the contrast gestures' examples already serve as hard negatives in
       training, and rejecting by them lowered the search F;
     - ``dim_weights="consistency"``: the encoders learn from frames weighted by the dimensions'
       consistency in the examples, and the raw share is split between the weighted and the
-      unweighted kernel (``None``: every part unweighted, the retriever of sessions 4–7).
+      unweighted kernel (``None``: every part unweighted, the retriever of sessions 4–7);
+    - ``features=None`` means :data:`LEARNED_FEATURES`: the hands are read as their kinematic
+      features (elbow and wrist positions, hand backs), the head as its angles (``"angles"``:
+      the angles everywhere, the retriever of sessions 4–15).
 
     >>> r = learned_retriever(steps=30)
-    >>> r.aligner, r.dim_weights
-    (LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0), 'consistency')
+    >>> r.aligner, r.dim_weights, r.features
+    (LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0), 'consistency', {'hands': 'kinematic', 'head': 'angles'})
     """
     from ..retrieval import GestureRetriever
 
-    retriever = GestureRetriever.default(contrast=contrast, dim_weights=dim_weights, **options)
+    retriever = GestureRetriever.default(contrast=contrast, dim_weights=dim_weights,
+                                         features=LEARNED_FEATURES if features is None else features, **options)
     retriever.aligner = LearnedAligner(steps, n_encoders, raw_weight, sigma=retriever.aligner.sigma,
                                        warp_weight=retriever.aligner.warp_weight, seed=seed,
                                        backend=retriever.aligner.backend, **(encoder_options or {}))
