@@ -250,7 +250,9 @@ def test_held_out_early_stopping(toy):
     data = ContrastiveBatches(examples[keep], lengths[keep], [stream], steps=1)
     s, a, n = data.fixed_negatives(128, seed=1000)
     check = HeldOutCheck(examples[1, : int(lengths[1])], examples[keep], lengths[keep], [(data.streams[0], a, n)])
-    assert check.score(encoder) == pytest.approx(max(values), abs=1e-12)
+    # float32 embeddings: the batched matmuls may sum in another order from one call to the next
+    # (CI once measured 3e-9 apart under load), so equal to float32 precision, not bit for bit
+    assert check.score(encoder) == pytest.approx(max(values), abs=1e-6)
     # the held-out example ranks above most negatives once trained, not before
     torch.manual_seed(0)
     assert check.score(encoder) > check.score(FrameEncoder(3, dim=8, hidden=16))
