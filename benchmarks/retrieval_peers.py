@@ -87,7 +87,7 @@ SYNTH_TARGETS = [("nod", "head"), ("shake", "head"), ("so_what", "hands"), ("to_
 #: the end-to-end methods and the kernel-only ablation (``tg`` is shared); ``tg learned`` is
 #: ``retrieve --encoder-steps`` (a frame encoder trained from the examples, docs/learned-retrieval.md)
 E2E = ("tg", "tg no contrast", "tg learned", "MASS", "sDTW", "MASS kinematic", "sDTW kinematic")
-#: the torchgesture configurations whose margin over the better peer the verdict reports
+#: the torchgesture configurations whose margin over the best peer the verdict reports
 TG_METHODS = ("tg", "tg learned")
 PEERS = ("MASS", "sDTW")
 #: The peers' other input: a user gives MASS and sDTW whichever input they do best on, and
@@ -445,9 +445,9 @@ def verdict(bandai: list[dict], seeds: dict[int, list[dict]] | None = None) -> t
     n = len(seeds)
     parts = [f"{m} {margins[m].mean():+.3f} (≥ +0.1 on {int((margins[m] >= 0.1).sum())} of {n} seeds)"
              for m in TG_METHODS]
-    return met, (f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1 over the better peer). Over {n} Bandai-Namco "
+    return met, (f"**{'Met' if met else 'Not met'}** (goal: ≥ +0.1 over the best peer). Over {n} Bandai-Namco "
                  f"corpora (seeds {_seed_names(seeds)}: other example draws and other streams from the same clips) "
-                 f"the mean margin of the mean search F over the better end-to-end peer is " + "; ".join(parts)
+                 f"the mean margin of the mean search F over the best end-to-end peer (on either input) is " + "; ".join(parts)
                  + f" ([across corpus seeds](results-peers.md#across-corpus-seeds)).{_draws_text(draws)} {one}")
 
 
@@ -884,7 +884,7 @@ def _sweep_text(results: dict, sweep: dict | None) -> str:
     best = [max(v["MASS"][1], v["sDTW"][1]) for v in zones.values()]
     lo, hi = min(best), max(best)
     out = ["## Peers' exclusion zone", "",
-           ("Mean F on Bandai-Namco of the end-to-end peers with other exclusion zones (fraction of the median "
+           ("Mean F on Bandai-Namco of the end-to-end peers on the angles with other exclusion zones (fraction of the median "
             "example length; 0.25 is stumpy's default for its matrix profiles), search F with the tune CV F in "
             f"brackets; tg: {_mean(rows, 'tg'):.3f}. A zone shorter than the matches lets two matches overlap one "
             "truth span, which the overlap rule counts as two true positives (tg's detections never overlap); "
@@ -942,7 +942,7 @@ def _training_seeds_text(results: dict, seeds: dict[int, list[dict]] | None) -> 
 
 `tg learned` trains two frame encoders from random initial weights (`learned_retriever(seed=k)`
 uses the seeds k and k + 1; the default is 0). The same protocol with the encoders of other
-training seeds shows how much of its margin over the better peer is the luck of one draw; the
+training seeds shows how much of its margin over the best peer is the luck of one draw; the
 retriever's settings were chosen on the corpora of seeds 1–5 with the default draw, and no seed
 is chosen from this table.
 
@@ -982,7 +982,7 @@ by hand: rerun the script (`--quick` for one target per corpus, no files written
 
 {words}
 
-Per Bandai-Namco target of seed 0 (tg / tg learned vs the better end-to-end peer): {_losses(bandai)}.
+Per Bandai-Namco target of seed 0 (tg / tg learned vs the best end-to-end peer): {_losses(bandai)}.
 
 {_summary(results)}
 
@@ -994,8 +994,8 @@ Per Bandai-Namco target of seed 0 (tg / tg learned vs the better end-to-end peer
 
 ## End to end
 
-Search-session F (precision / recall) at the CV threshold; margin = F tg − the better of MASS and
-sDTW; seconds = wall time per method for the whole target (fit + score + suppress all 6 sessions;
+Search-session F (precision / recall) at the CV threshold; margin = F tg − the best of MASS and
+sDTW on either input; seconds = wall time per method for the whole target (fit + score + suppress all 6 sessions;
 for tg including the DTAK against every other gesture's examples).
 
 {e2e}
