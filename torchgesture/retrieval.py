@@ -526,7 +526,7 @@ class GestureRetriever(nn.Module):
                  normalizer: ZNorm | None = None, threshold: float | None = None, contrast: bool = True,
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
-                 detrend_s: float | None = None, velocity: bool = False, features: str = "angles",
+                 detrend_s: float | None = None, velocity: bool = False, features: str | Mapping[str, str] = "angles",
                  dim_weights: str | None = None):
         super().__init__()
         self.reducer = reducer

@@ -849,7 +849,8 @@ LEARNED_FEATURES = {"hands": "kinematic", "head": "angles"}
 
 def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int = 2, raw_weight: float = 0.5,
                       contrast: bool = False, encoder_options: dict | None = None,
-                      dim_weights: str | None = "consistency", features=None, **options):
+                      dim_weights: str | None = "consistency", features: str | dict[str, str] | None = None,
+                      **options):
     """:meth:`GestureRetriever.default(**options) <torchgesture.retrieval.GestureRetriever.default>`
     with a :class:`LearnedAligner` (its warp weight; the raw-angle σ still from the ``sigma`` rule)
     in the aligner slot; ``encoder_options`` go to the :class:`LearnedAligner` (``encoder_sigma``,
