@@ -556,7 +556,7 @@ def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
         rows = []
         calls = [{"corpus": corpus, "label": label, "region": "hands", "tune": tune, "search": search,
                   "ablation": False, "variants": False} for label in BANDAI_TARGETS]
-        for label, row in zip(BANDAI_TARGETS, run_targets(calls, getattr(args, "jobs", 1))):
+        for label, row in zip(BANDAI_TARGETS, run_targets(calls, args.jobs)):
             rows.append(row)
             rows[-1].pop("peer_inputs")
             print(f"bandai seed {seed} {label}: " + ", ".join(f"{m} F {v.f:.2f}" for m, v in rows[-1]["prf"].items()),

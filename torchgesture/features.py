@@ -181,11 +181,12 @@ def kinematic_features(x: torch.Tensor, region: str) -> torch.Tensor:
     >>> kinematic_features(torch.tensor([[90.0, 0.0, 0.0]]), "head").round(decimals=4)  # turned left
     tensor([[1., 0., 0., 0., 1., 0.]])
     """
+    from .io.session import REGION_DIMS
     from .rotations import euler_to_matrix
 
     if region not in KINEMATIC_CHANNELS:
         raise ValueError(f"unknown region {region!r}; expected one of {', '.join(sorted(KINEMATIC_CHANNELS))}")
-    angles = 3 * (1 if region == "head" else 4)
+    angles = REGION_DIMS[region]
     if x.ndim < 1 or x.shape[-1] != angles:
         raise ValueError(f"the {region} region has {angles} angles in the last dimension, got shape {tuple(x.shape)}")
     if not x.is_floating_point():
