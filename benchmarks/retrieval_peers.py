@@ -105,7 +105,9 @@ TG_VARIANTS = {# Zhou's step weights (free warping): alone, and the defaults bef
                "w=0.5": {"warp_weight": 0.5},
                "σ×2": {"sigma_factor": 2.0}, "σ×4": {"sigma_factor": 4.0}, "+velocity": {"velocity": True},
                # the kernel widths the issue names: the paper's 0.1 and Zhou's adaptive rule
-               "σ=0.1": {"sigma": 0.1}, "σ=zhou": {"sigma": "zhou"}}
+               "σ=0.1": {"sigma": 0.1}, "σ=zhou": {"sigma": "zhou"},
+               # cohort normalisation against 24 random windows of the streams (docs/retrieval.md)
+               "cohort": {"cohort": 24}}
 
 
 @contextlib.contextmanager
@@ -756,7 +758,9 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
   weighted frames of the target's examples against prefilter-passing windows of the unlabelled
   tune and search streams away from the examples, with the other gestures' examples as hard
-  negatives; no annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
+  negatives; minus the mean of the same four DTAK against 24 random windows of the streams
+  away from the examples ([cohort normalisation](retrieval.md#cohort-normalisation)); no
+  annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
   **tg learned seed 2**, **seed 4**: the same with `learned_retriever(seed=2)` and `seed=4` (its
   encoders trained from other random initial weights; [training
   seeds](#training-seeds-of-the-learned-retriever)).
@@ -844,8 +848,8 @@ def _reading(results: dict) -> str:
   step penalises that, and so does a warp weight below 1 (docs/dtak.md). Given torchgesture's own
   segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
 - **Learned frame spaces** (`tg learned`, `retrieve --encoder-steps 60`: the mean of DTAK on the raw
-  angles, unweighted and weighted, and on the embeddings of two frame encoders trained from the
-  examples, contrast off) score
+  kinematic features, unweighted and weighted, and on the embeddings of two frame encoders trained from the
+  examples, minus the same mean against 24 random windows of the streams, contrast off) score
   {mean['tg learned']:.3f} on Bandai-Namco (tune CV F {tune['tg learned']:.3f}) and {smean['tg learned']:.3f} on the synthetic corpus
   (tune CV F {stune['tg learned']:.3f}); bye / byebye / guide {f('bye', 'tg learned')} / {f('byebye', 'tg learned')} / {f('guide', 'tg learned')}.
   Its settings were chosen on the Bandai-Namco corpora of seeds 1–5; seed 0 and the seeds of
@@ -1015,7 +1019,9 @@ the tune CV F of both corpora; search F confirms): `w=1` = Zhou's step weights (
 `σ×2`, `σ×4` = the median-rule kernel width times 2 / 4 (`GestureRetriever.default(sigma_factor=...)`);
 `σ=0.1` = the paper's width on z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` /
 `sigma="zhou"`); `+velocity` = the frame velocities (central differences of the unwrapped angles)
-appended to the angles as features, z-normalised with them (`velocity=True`). Every variant keeps the other defaults (warp weight 0, contrast on).
+appended to the angles as features, z-normalised with them (`velocity=True`); `cohort` = a segment's
+median DTAK minus 0.5 × its mean DTAK against 24 random windows of the streams away from the examples
+(`cohort=24`, [cohort normalisation](retrieval.md#cohort-normalisation)). Every variant keeps the other defaults (warp weight 0, contrast on).
 
 {variants_table(results)}
 

@@ -109,6 +109,20 @@ def test_learned_encoder(corpus, tmp_path, capsys):
     assert "expected a positive integer" in capsys.readouterr().err and not (tmp_path / "none.csv").exists()
 
 
+def test_cohort(corpus, tmp_path, capsys):
+    assert retrieve(corpus, tmp_path / "c.csv", "--cohort", "8", "--threshold", "0.2", "--sessions", "synth_002",
+                    "--summary", str(tmp_path / "c.json")) == 0
+    assert "cohort of 8 windows;" in capsys.readouterr().out
+    assert json.loads((tmp_path / "c.json").read_text())["cohort"] == 8
+    assert retrieve(corpus, tmp_path / "p.csv", "--threshold", "0.2", "--sessions", "synth_002") == 0
+    assert "cohort of" not in capsys.readouterr().out
+    cohort, plain = read_csv(tmp_path / "c.csv"), read_csv(tmp_path / "p.csv")
+    assert cohort and plain and cohort != plain  # the cohort term lowers every score
+    with pytest.raises(SystemExit):
+        retrieve(corpus, tmp_path / "none.csv", "--cohort", "-2")
+    assert "expected a non-negative integer" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--gesture", "wave"], "no examples labelled 'wave' (labels present: nod, regress, shake, so_what, to_fro)"),
     (["--sessions", "synth_009"], "--sessions names unknown session(s) synth_009"),

@@ -368,8 +368,10 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
     from torchgesture.retrieval import GestureRetriever
 
     corpus, examples = nod_corpus
-    assert learned_retriever(steps=4).dim_weights == "consistency"  # the default (next test); here unweighted
-    r = learned_retriever(steps=4, dim_weights=None)
+    default = learned_retriever(steps=4)
+    assert default.dim_weights == "consistency"  # the default (next test); here unweighted
+    assert (default.cohort, default.cohort_weight) == (24, 1.0)  # the default (tests/test_cohort.py); here off
+    r = learned_retriever(steps=4, dim_weights=None, cohort=0)
     assert isinstance(r.aligner, LearnedAligner) and r.contrast is False and r.sigma_rule == "median"
     assert r.aligner.warp_weight == GestureRetriever.default().aligner.warp_weight
     with pytest.raises(RuntimeError, match="replaces it"):
@@ -466,7 +468,7 @@ def test_learned_aligner_encoder_architecture(nod_corpus):
 
 def test_learned_aligner_one_encoder_alone(nod_corpus):
     corpus, examples = nod_corpus
-    r = learned_retriever(steps=3, n_encoders=1, raw_weight=0.0).fit(corpus, examples, "nod", "head")
+    r = learned_retriever(steps=3, n_encoders=1, raw_weight=0.0, cohort=0).fit(corpus, examples, "nod", "head")
     assert isinstance(r.aligner_, EncodedAligner) and r.sigma_ == 0.5
     enc = r.aligner_.encode(r.example_frames_, r.example_lengths_)
     sim = cdist_dtak(enc, enc, 0.5, r.example_lengths_, r.example_lengths_, warp_weight=r.aligner_.warp_weight)

@@ -52,7 +52,7 @@ __all__ = [
     "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "DIM_WEIGHT_RULES", "SessionScores",
     "FoldResult", "ThresholdFit",
     "greedy_nms", "candidate_spans", "apply_threshold", "best_threshold", "fit_threshold",
-    "loo_scores", "pairwise_dtak", "examples_threshold", "GestureRetriever",
+    "loo_scores", "pairwise_dtak", "examples_threshold", "cohort_windows", "GestureRetriever",
 ]
 
 #: Region of each of the paper's gestures (other labels: any region, see ``contrast_labels``).
@@ -97,9 +97,14 @@ class SessionScores:
             frames, kept fraction).
         segmentation: the candidate segments (``starts (S,)``, ``lengths (L,)``, windows).
         passed: ``(S, L)`` bool, candidate segments the prefilter accepts.
-        score: ``(S, L)`` float64 median DTAK against the target's examples; NaN where not passed.
+        score: ``(S, L)`` float64 median DTAK against the target's examples, minus ``cohort_offset``
+            when there is one; NaN where not passed.
         contrast: ``{gesture: (S, L) float64}`` median DTAK against each other gesture's examples
-            (NaN where not passed); empty without contrast examples.
+            (NaN where not passed), minus the same ``cohort_offset``; empty without contrast examples.
+        cohort_offset: ``(S, L)`` float64 ``cohort_weight`` × the mean DTAK against the retriever's
+            cohort windows (NaN where not passed), or ``None`` without a cohort. It is subtracted
+            from ``score`` and from every contrast score alike, so the contrast rule compares the
+            median DTAK as without it.
     """
 
     session: str
@@ -110,6 +115,7 @@ class SessionScores:
     passed: torch.Tensor
     score: torch.Tensor
     contrast: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
+    cohort_offset: torch.Tensor | None = None
 
     @property
     def n_frames(self) -> int:
@@ -402,6 +408,58 @@ def examples_threshold(loo: torch.Tensor, quantile: float = 0.1, factor: float =
     return float(torch.quantile(loo.double(), quantile)) * factor
 
 
+def cohort_windows(stream_lengths: Sequence[int], lengths: Sequence[int], n: int, seed: int = 0,
+                   exclude: Sequence[Sequence[tuple[int, int]]] | None = None) -> list[tuple[int, int, int]]:
+    """``n`` random windows of the streams for cohort normalisation (:class:`GestureRetriever`'s ``cohort``).
+
+    Window ``k`` has length ``lengths[k % len(lengths)]``; its start is drawn uniformly from every
+    start where a window of that length fits in a stream, pooled over the streams, and avoids the
+    ``exclude`` ranges (e.g. the examples). Seeded: the same arguments give the same windows.
+
+    Args:
+        stream_lengths: the number of frames of each stream.
+        lengths: the window lengths to cycle through (e.g. the examples' reduced lengths).
+        n: how many windows.
+        seed: the draw's seed.
+        exclude: per stream, ``[lo, hi)`` frame ranges a window must not overlap.
+
+    Returns:
+        ``[(stream, start, length)] * n``.
+
+    Raises:
+        ValueError: ``n`` or a length below 1, ``exclude`` not one list per stream, or no stream
+            with room for a window of one of the lengths.
+
+    >>> cohort_windows([100, 50], [20, 30], 3, exclude=[[(0, 90)], []])
+    [(1, 26, 20), (1, 13, 30), (1, 15, 20)]
+    """
+    lengths = [int(v) for v in lengths]
+    if n < 1 or not lengths or min(lengths) < 1:
+        raise ValueError(f"need n >= 1 windows of positive lengths, got n={n}, lengths={lengths}")
+    exclude = [[] for _ in stream_lengths] if exclude is None else exclude
+    if len(exclude) != len(stream_lengths):
+        raise ValueError(f"exclude must list the ranges of each of the {len(stream_lengths)} streams, "
+                         f"got {len(exclude)}")
+    starts = {}  # length -> (stream, start) of every allowed window
+    for length in set(lengths):
+        found = []
+        for k, (total, ranges) in enumerate(zip(stream_lengths, exclude)):
+            ok = np.ones(max(0, int(total) - length + 1), dtype=bool)
+            for lo, hi in ranges:  # a window [s, s + length) overlaps [lo, hi) iff lo - length < s < hi
+                ok[max(0, lo - length + 1):max(0, hi)] = False
+            found.append(np.stack([np.full(int(ok.sum()), k), np.flatnonzero(ok)], 1))
+        starts[length] = np.concatenate(found)
+        if not len(starts[length]):
+            raise ValueError(f"no stream has room for a window of {length} frames away from the excluded ranges")
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        length = lengths[i % len(lengths)]
+        stream, start = starts[length][rng.integers(len(starts[length]))]
+        out.append((int(stream), int(start), length))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # the retriever
 
@@ -494,6 +552,15 @@ class GestureRetriever(nn.Module):
             (:func:`~torchgesture.dtak.consistency_weights`); ``sigma_rule`` then measures the
             weighted frames. It raised the search F on real and synthetic corpora
             (``docs/retrieval.md``); the aligner must have ``weights``.
+        cohort: cohort normalisation (speaker verification's T-norm, its mean shift): at
+            :meth:`fit`, draw this many random windows of the corpus's reduced streams, away from
+            every example (:func:`cohort_windows`, lengths cycling through the examples'), and
+            score a segment by its median DTAK against the examples minus ``cohort_weight`` × its
+            mean DTAK against these windows. A segment that resembles any stretch of the streams
+            (walking, standing) loses score; one that resembles only the examples keeps it. No
+            annotation is used. ``0`` (the default, the paper's score): off.
+        cohort_weight: the weight of the cohort term (``≥ 0``).
+        cohort_seed: the seed of the cohort windows' draw.
 
     Attributes (after :meth:`fit`):
         label_, region_: the target gesture and its region.
@@ -505,6 +572,8 @@ class GestureRetriever(nn.Module):
         default_threshold_: the examples-only threshold.
         aligner_, sigma_: the aligner in use and its kernel width.
         dim_weights_: ``(D,)`` the kernel's dimension weights, or ``None``.
+        cohort_windows_: ``[(session, start, length)]`` the cohort windows in reduced frames
+            (empty without ``cohort``); ``cohort_frames_``, ``cohort_lengths_`` their padded frames.
         threshold_fit_: the :class:`ThresholdFit` of :meth:`fit_threshold` (or ``None``).
 
     Example (one session with a nod every 10 s; two of them are the examples)::
@@ -527,7 +596,7 @@ class GestureRetriever(nn.Module):
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
                  detrend_s: float | None = None, velocity: bool = False, features: str | Mapping[str, str] = "angles",
-                 dim_weights: str | None = None):
+                 dim_weights: str | None = None, cohort: int = 0, cohort_weight: float = 0.5, cohort_seed: int = 0):
         super().__init__()
         self.reducer = reducer
         self.segmenter = segmenter
@@ -563,6 +632,11 @@ class GestureRetriever(nn.Module):
             raise ValueError(f"dim_weights must be one of {', '.join(map(repr, DIM_WEIGHT_RULES))}, "
                              f"got {dim_weights!r}")
         self.dim_weights = dim_weights
+        if isinstance(cohort, bool) or not isinstance(cohort, int) or cohort < 0:
+            raise ValueError(f"cohort must be a number of windows >= 0, got {cohort!r}")
+        if not (math.isfinite(cohort_weight) and cohort_weight >= 0):
+            raise ValueError(f"cohort_weight must be a finite number >= 0, got {cohort_weight!r}")
+        self.cohort, self.cohort_weight, self.cohort_seed = cohort, float(cohort_weight), int(cohort_seed)
         self.threshold_fit_: ThresholdFit | None = None
         self._streams: dict[str, tuple[torch.Tensor, float]] = {}
         self._reductions: dict[str, Reduction] = {}
@@ -804,13 +878,40 @@ class GestureRetriever(nn.Module):
         if learn is not None:  # a learned aligner (models.encoder.LearnedAligner) trains on the parts fitted so far
             self.aligner_ = learn(self, progress=progress)
         self.sigma_ = float(self.aligner_.sigma)
+        self._draw_cohort([s for s in spans if s.label == label or s.label in self.contrast_labels_])
         if len(ex) > 1:
             self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
+            if self.cohort:  # an example's score as a found segment's: minus its cohort term
+                to_cohort = pairwise_dtak(self.aligner_, self.example_frames_, self.cohort_frames_,
+                                          self.example_lengths_, self.cohort_lengths_).double()
+                self.loo_scores_ = self.loo_scores_ - self.cohort_weight * to_cohort.mean(1)
             self.default_threshold_ = examples_threshold(self.loo_scores_, self.default_quantile, self.default_factor)
         else:  # one example has no leave-one-out score, so no examples-only threshold: tune or give one
             self.loo_scores_ = torch.zeros(0, dtype=torch.float64)
             self.default_threshold_ = math.nan
         return self
+
+    def _draw_cohort(self, examples: Sequence[Span]) -> None:
+        """Set ``cohort_windows_``, ``cohort_frames_`` and ``cohort_lengths_``: ``cohort`` random
+        windows of the reduced streams of every session with the region, away from ``examples``."""
+        self.cohort_windows_ = []
+        self.cohort_frames_ = self.cohort_lengths_ = None
+        if not self.cohort:
+            return
+        names = [n for n in self.corpus_.names if self.has_region(n)]
+        exclude = []
+        for name in names:
+            red, fps = self.reduction(name), self._region(name)[1]
+            exclude.append([reduce_span(red, round(s.start * fps), round(s.end * fps))
+                            for s in examples if s.session == name])
+        try:
+            drawn = cohort_windows([len(self.reduction(n)) for n in names], self.example_lengths_.tolist(),
+                                   self.cohort, self.cohort_seed, exclude)
+        except ValueError as err:
+            raise FormatError(self.corpus_.root, f"cannot draw {self.cohort} cohort windows: {err}") from None
+        self.cohort_windows_ = [(names[k], start, length) for k, start, length in drawn]
+        self.cohort_frames_, self.cohort_lengths_ = _pad(
+            [self.reduction(n).frames[start:start + length] for n, start, length in self.cohort_windows_])
 
     def _rule_sigma(self, frames: torch.Tensor) -> float:
         """``sigma_rule``'s kernel width (times ``sigma_factor``) on padded example ``frames``
@@ -841,10 +942,10 @@ class GestureRetriever(nn.Module):
                 ok = ok.reshape(stds.shape[:2])
             return ok & seg.mask
 
-    def _median_dtak(self, stream, starts, lengths, frames, frame_lengths) -> torch.Tensor:
+    def _median_dtak(self, stream, starts, lengths, frames, frame_lengths, mean: bool = False) -> torch.Tensor:
         tau = self.aligner_(stream, starts, lengths, frames, frame_lengths)  # on the user's threads
         with torch_threads(1):
-            return _median(tau.double(), -1)
+            return tau.double().mean(-1) if mean else _median(tau.double(), -1)
 
     def prefiltered(self, name: str) -> tuple[Reduction, Segmentation, torch.Tensor]:
         """The session's reduction, its candidate segments and the ``(S, L)`` bool mask of those the
@@ -861,7 +962,9 @@ class GestureRetriever(nn.Module):
         DTAK runs once over every start point with at least one segment the prefilter passes
         (all lengths at once, :func:`~torchgesture.dtak.multiscale_dtak`); the rest is masked.
         The contrast gestures are scored too when ``contrast`` (default: the ``contrast``
-        setting) is on, and added to the cached scores when a later call asks for them.
+        setting) is on, and added to the cached scores when a later call asks for them. With a
+        ``cohort``, ``cohort_weight`` × the mean DTAK against the cohort windows is subtracted from
+        every score (:class:`SessionScores`' ``cohort_offset``).
         """
         self._check_fitted()
         contrast = self.contrast if contrast is None else contrast
@@ -869,17 +972,24 @@ class GestureRetriever(nn.Module):
         if result is None:
             red, seg, passed = self.prefiltered(name)
             score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
-            result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score)
+            offset = None
+            if self.cohort:
+                offset = self.cohort_weight * self._score_rows(red, seg, passed, self.cohort_frames_,
+                                                               self.cohort_lengths_, mean=True)
+                score = score - offset
+            result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score,
+                                   cohort_offset=offset)
             self._scores[name] = result
         if contrast:
             for c, (f, n) in self.contrast_frames_.items():
                 if c not in result.contrast:
-                    result.contrast[c] = self._score_rows(result.reduction, result.segmentation, result.passed, f, n)
+                    other = self._score_rows(result.reduction, result.segmentation, result.passed, f, n)
+                    result.contrast[c] = other if result.cohort_offset is None else other - result.cohort_offset
         return result
 
     def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor, frames: torch.Tensor,
-                    lengths: torch.Tensor) -> torch.Tensor:
-        """``(S, L)`` median DTAK against ``frames`` where ``passed``, NaN elsewhere."""
+                    lengths: torch.Tensor, mean: bool = False) -> torch.Tensor:
+        """``(S, L)`` median (or ``mean``) DTAK against ``frames`` where ``passed``, NaN elsewhere."""
         with torch_threads(1):  # small ops here; the DTAK kernels in _median_dtak use the user's threads
             score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
             rows = passed.any(1).nonzero().flatten()
@@ -889,7 +999,7 @@ class GestureRetriever(nn.Module):
             # every start is scored for every length; a DTAK row depends only on the rows before
             # it, so padding the end changes nothing for the segments that fit (the rest is masked)
             stream = torch.cat([stream, stream[-1:].expand(int(seg.lengths[-1]), -1)])
-        med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths)
+        med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths, mean)
         with torch_threads(1):
             score[rows] = torch.where(passed[rows], med, torch.nan)
         return score

@@ -88,7 +88,7 @@ retrieval_opts=(--region "$region" --examples "$corpus/examples.csv" --codes "$r
                 --nu "$prefilter_nu" --target-accuracy "$prefilter_target_accuracy" --sigma "$retrieval_sigma"
                 --contrast "$retrieval_contrast" --warp-weight "$retrieval_warp_weight" --detrend "${reduce_detrend:-none}"
                 --velocity "$retrieval_velocity" --features "${retrieval_features:-angles}"
-                --dim-weights "${retrieval_dim_weights:-none}")
+                --dim-weights "${retrieval_dim_weights:-none}" --cohort "${retrieval_cohort:-0}")
 
 # ---------------------------------------------------------------------------- helpers
 # record (and print) what the running stage wrote
@@ -159,7 +159,8 @@ retrieve_command() {
   if [ "$retrieval_contrast" = true ]; then retrieve_cmd+=(--contrast); else retrieve_cmd+=(--no-contrast); fi
   if [ "${reduce_detrend:-none}" != none ]; then retrieve_cmd+=(--detrend "$reduce_detrend"); fi
   if [ "$retrieval_velocity" = true ]; then retrieve_cmd+=(--velocity); fi
-  retrieve_cmd+=(--features "${retrieval_features:-angles}" --dim-weights "${retrieval_dim_weights:-none}")
+  retrieve_cmd+=(--features "${retrieval_features:-angles}" --dim-weights "${retrieval_dim_weights:-none}"
+                --cohort "${retrieval_cohort:-0}")
 }
 
 # ---------------------------------------------------------------------------- stages

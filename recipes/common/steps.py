@@ -114,6 +114,8 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
                    help="what the retriever compares: the region's Euler angles or their kinematic features")
     p.add_argument("--dim-weights", choices=("none", "consistency"), default="none",
                    help="weigh the DTAK kernel's dimensions by their consistency in the examples")
+    p.add_argument("--cohort", type=int, default=0,
+                   help="random windows of the streams for cohort normalisation (0: off)")
 
 
 def retriever_options(args) -> dict:
@@ -122,7 +124,7 @@ def retriever_options(args) -> dict:
             "n_scales": args.scales, "nu": args.nu, "target_accuracy": args.target_accuracy,
             "contrast": args.contrast == "true", "warp_weight": args.warp_weight, "detrend_s": args.detrend,
             "velocity": args.velocity == "true", "features": args.features,
-            "dim_weights": None if args.dim_weights == "none" else args.dim_weights}
+            "dim_weights": None if args.dim_weights == "none" else args.dim_weights, "cohort": args.cohort}
 
 
 def retriever(args):

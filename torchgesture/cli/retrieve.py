@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._args import positive_int, unit
+from ._args import count, positive_int, unit
 
 NAME = "retrieve"
 #: --strategy values (torchgesture.distributed_retrieval.STRATEGIES, without importing Lightning here)
@@ -71,6 +71,11 @@ def add_arguments(parser) -> None:
                              "variance in the examples is motion rather than posture differences between them "
                              "(raised the search F on real and synthetic corpora, docs/retrieval.md); "
                              "default none, and consistency with --encoder-steps")
+    parser.add_argument("--cohort", type=count, default=None, metavar="N",
+                        help="cohort normalisation: score a segment by its median DTAK against the examples minus "
+                             "0.5 (1 with --encoder-steps) x its mean DTAK against N random windows of the corpus's "
+                             "streams, away from the examples (segments like any stretch of the streams lose score; "
+                             "no annotation used). Default 0 (off), and 24 with --encoder-steps (docs/retrieval.md)")
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
@@ -154,6 +159,8 @@ def run(args) -> int:
         options["warp_weight"] = args.warp_weight
     if args.contrast is not None:
         options["contrast"] = args.contrast
+    if args.cohort is not None:  # else each retriever's default
+        options["cohort"] = args.cohort
     if args.detrend is not None and not args.detrend > 0:
         raise FormatError("--detrend", f"expected a positive number of seconds, got {args.detrend}")
     if args.early_stopping and args.encoder_steps is None:
@@ -214,7 +221,7 @@ def run(args) -> int:
                    "warp_weight": warp, "encoder_steps": args.encoder_steps, "early_stopping": args.early_stopping,
                    "velocity": retriever.velocity, "features": retriever.features_, "dim_weights": None if retriever.dim_weights_ is None
                    else [round(w, 4) for w in retriever.dim_weights_.tolist()],
-                   "contrast": contrast, "sessions": list(sessions), "minutes_searched": minutes,
+                   "contrast": contrast, "cohort": retriever.cohort, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
@@ -223,6 +230,7 @@ def run(args) -> int:
           f"warp weight {warp:g}; {'kinematic features; ' if retriever.features_ == 'kinematic' else ''}"
           f"{'consistency-weighted dimensions; ' if retriever.dim_weights_ is not None else ''}"
           f"contrast {'on' if contrast else 'off'}; "
+          f"{f'cohort of {retriever.cohort} windows; ' if retriever.cohort else ''}"
           f"{f'learned encoder ({args.encoder_steps} steps{_stopped(retriever)}); ' if args.encoder_steps else ''}"
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0

@@ -850,13 +850,13 @@ LEARNED_FEATURES = {"hands": "kinematic", "head": "angles"}
 def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int = 2, raw_weight: float = 0.5,
                       contrast: bool = False, encoder_options: dict | None = None,
                       dim_weights: str | None = "consistency", features: str | dict[str, str] | None = None,
-                      **options):
+                      cohort: int = 24, cohort_weight: float = 1.0, **options):
     """:meth:`GestureRetriever.default(**options) <torchgesture.retrieval.GestureRetriever.default>`
     with a :class:`LearnedAligner` (its warp weight; the raw-angle σ still from the ``sigma`` rule)
     in the aligner slot; ``encoder_options`` go to the :class:`LearnedAligner` (``encoder_sigma``,
     ``keep_unweighted``, and :func:`train_encoder`'s ``dim``, ``gamma``, ...).
 
-    Three defaults differ from the plain retriever's, each chosen on the development corpora and
+    Four defaults differ from the plain retriever's, each chosen on the development corpora and
     confirmed on held-out ones (``docs/learned-retrieval.md``):
 
     - contrast is off: the contrast gestures' examples already serve as hard negatives in
@@ -866,16 +866,20 @@ def learned_retriever(steps: int = DEFAULT_STEPS, seed: int = 0, n_encoders: int
       unweighted kernel (``None``: every part unweighted, the retriever of sessions 4–7);
     - ``features=None`` means :data:`LEARNED_FEATURES`: the hands are read as their kinematic
       features (elbow and wrist positions, hand backs), the head as its angles (``"angles"``:
-      the angles everywhere, the retriever of sessions 4–15).
+      the angles everywhere, the retriever of sessions 4–15);
+    - cohort normalisation: a segment scores its median DTAK against the examples minus
+      ``cohort_weight`` (1) × its mean DTAK against ``cohort`` (24) random windows of the corpus's
+      streams (``cohort=0``: off, the retriever of sessions 4–17).
 
     >>> r = learned_retriever(steps=30)
-    >>> r.aligner, r.dim_weights, r.features
-    (LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0), 'consistency', {'hands': 'kinematic', 'head': 'angles'})
+    >>> r.aligner, r.dim_weights, r.features, r.cohort, r.cohort_weight
+    (LearnedAligner(steps=30, n_encoders=2, raw_weight=0.5, encoder_sigma=0.5, warp_weight=0, seed=0), 'consistency', {'hands': 'kinematic', 'head': 'angles'}, 24, 1.0)
     """
     from ..retrieval import GestureRetriever
 
     retriever = GestureRetriever.default(contrast=contrast, dim_weights=dim_weights,
-                                         features=LEARNED_FEATURES if features is None else features, **options)
+                                         features=LEARNED_FEATURES if features is None else features,
+                                         cohort=cohort, cohort_weight=cohort_weight, **options)
     retriever.aligner = LearnedAligner(steps, n_encoders, raw_weight, sigma=retriever.aligner.sigma,
                                        warp_weight=retriever.aligner.warp_weight, seed=seed,
                                        backend=retriever.aligner.backend, **(encoder_options or {}))

@@ -30,6 +30,8 @@ retrieval_features: angles    # angles | kinematic: elbow/wrist positions and ha
                               # kinematic helped the learned retriever on real arm gestures (docs/learned-retrieval.md)
 retrieval_dim_weights: none   # none | consistency: weigh the DTAK kernel's dimensions by their
                               # consistency in the examples (retrieve --dim-weights; docs/retrieval.md)
+retrieval_cohort: 0           # windows of the streams for cohort normalisation (retrieve --cohort;
+                              # docs/retrieval.md); 0 = off, so the recorded RESULTS.md stay what they are
 threshold: cv                 # cv (k-fold CV on the tune sessions) | examples | a number
 threshold_folds: 3
 
