@@ -42,3 +42,14 @@ def bandai2(shared_data) -> Path:
 def beat2(shared_data) -> Path:
     """The BEAT2 sample directory (SMPL-X npz, WAV, TextGrid)."""
     return _require(shared_data / "beat2-sample")
+
+
+@pytest.fixture(scope="session")
+def corpus(tmp_path_factory) -> Path:
+    """A 4-minute synthetic corpus (seed 0), read only: sessions synth_000/001 hold the examples,
+    synth_002 is tune (the retrieval tests; modules that need another corpus define their own)."""
+    from torchgesture.datasets.synthetic import make_corpus
+
+    out = tmp_path_factory.mktemp("synthetic") / "corpus"
+    make_corpus(out, minutes=4, seed=0)
+    return out

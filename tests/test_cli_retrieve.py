@@ -16,15 +16,6 @@ from torchgesture.io.annotations import read_annotations, read_csv, write_csv
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="session")
-def corpus(tmp_path_factory):
-    from torchgesture.datasets.synthetic import make_corpus
-
-    out = tmp_path_factory.mktemp("cli_retrieve") / "corpus"
-    make_corpus(out, minutes=4, seed=0)
-    return out
-
-
 def retrieve(corpus, out, *extra):
     return main(["retrieve", str(corpus), "--examples", str(corpus / "examples.csv"), "--gesture", "shake",
                  "--region", "head", "--out", str(out), "--quiet", *extra])

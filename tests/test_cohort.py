@@ -11,7 +11,7 @@ from torchgesture.errors import FormatError
 from torchgesture.io import Span
 from torchgesture.io.annotations import read_csv
 from torchgesture.reduce import reduce_span
-from torchgesture.retrieval import GestureRetriever, _median, cohort_windows, loo_scores, pairwise_dtak
+from torchgesture.retrieval import GestureRetriever, cohort_windows, loo_scores, pairwise_dtak
 
 
 # ------------------------------------------------------------------------------- the windows
@@ -62,15 +62,6 @@ def test_cohort_windows_errors():
 
 
 # ------------------------------------------------------------------------------- the retriever
-
-
-@pytest.fixture(scope="module")
-def corpus(tmp_path_factory):
-    from torchgesture.datasets.synthetic import make_corpus
-
-    out = tmp_path_factory.mktemp("cohort") / "corpus"
-    make_corpus(out, minutes=4, seed=2)
-    return out
 
 
 @pytest.fixture(scope="module")

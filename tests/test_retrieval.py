@@ -31,16 +31,6 @@ from torchgesture.segment import multiscale_segments
 
 
 @pytest.fixture(scope="session")
-def corpus(tmp_path_factory):
-    """A 4-minute synthetic corpus (seed 0): sessions synth_000/001 hold the examples, synth_002 is tune."""
-    from torchgesture.datasets.synthetic import make_corpus
-
-    out = tmp_path_factory.mktemp("retrieval") / "corpus"
-    make_corpus(out, minutes=4, seed=0)
-    return out
-
-
-@pytest.fixture(scope="session")
 def fitted(corpus):
     """Retrievers for nod and shake with the default settings, thresholds cross-validated on the tune session."""
     truth = read_csv(corpus / "truth.csv")

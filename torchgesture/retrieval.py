@@ -878,7 +878,7 @@ class GestureRetriever(nn.Module):
         if learn is not None:  # a learned aligner (models.encoder.LearnedAligner) trains on the parts fitted so far
             self.aligner_ = learn(self, progress=progress)
         self.sigma_ = float(self.aligner_.sigma)
-        self._draw_cohort([s for s in spans if s.label == label or s.label in self.contrast_labels_])
+        self._draw_cohort(used)
         if len(ex) > 1:
             self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
             if self.cohort:  # an example's score as a found segment's: minus its cohort term
