@@ -736,7 +736,11 @@ def main(argv=None) -> None:
     write_docs(results, machine, sweep, seeds, date=started)
 
 
-PROTOCOL = """\
+#: the learned retriever's defaults, as the method descriptions below state them
+_LEARNED = learned_retriever()
+_LEARNED_CONTRAST = "with contrast" if _LEARNED.contrast else "without contrast"
+_LEARNED_COHORT = "" if _LEARNED.cohort_weight == 1 else f"{_LEARNED.cohort_weight:g} × "
+PROTOCOL = f"""\
 Every method turns each session into scored candidate spans (seconds of the original stream;
 torchgesture's never overlap, the peers' starts/ends are at least the exclusion zone apart). The decision threshold is fitted by the same 3-fold cross-validation on the
 3 tune sessions (`torchgesture.retrieval.fit_threshold`, folds = sessions, threshold = mean of the
@@ -750,7 +754,7 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   median DTAK, to another gesture's examples is dropped —, suppression).
   **tg no contrast**: the same with `contrast=False`.
 - **tg learned**: `torchgesture.models.encoder.learned_retriever()` (`retrieve --encoder-steps
-  60`): the same pipeline without contrast, on the hands' [kinematic
+  60`): the same pipeline {_LEARNED_CONTRAST}, on the hands' [kinematic
   features](data-formats-motion.md#kinematic-features) (elbow and wrist positions and hand backs,
   18-D; the head's angles), scoring a segment by the mean of four DTAK (warp
   weight 0): on the raw features, on the raw features with the examples' consistency weights per
@@ -758,7 +762,7 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
   weighted frames of the target's examples against prefilter-passing windows of the unlabelled
   tune and search streams away from the examples, with the other gestures' examples as hard
-  negatives; minus the mean of the same four DTAK against 24 random windows of the streams
+  negatives; minus {_LEARNED_COHORT}the mean of the same four DTAK against {_LEARNED.cohort} random windows of the streams
   away from the examples ([cohort normalisation](retrieval.md#cohort-normalisation)); no
   annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
   **tg learned seed 2**, **seed 4**: the same with `learned_retriever(seed=2)` and `seed=4` (its
@@ -849,7 +853,7 @@ def _reading(results: dict) -> str:
   segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
 - **Learned frame spaces** (`tg learned`, `retrieve --encoder-steps 60`: the mean of DTAK on the raw
   kinematic features, unweighted and weighted, and on the embeddings of two frame encoders trained from the
-  examples, minus the same mean against 24 random windows of the streams, contrast off) score
+  examples, minus {_LEARNED_COHORT}the same mean against {_LEARNED.cohort} random windows of the streams, contrast {'on' if _LEARNED.contrast else 'off'}) score
   {mean['tg learned']:.3f} on Bandai-Namco (tune CV F {tune['tg learned']:.3f}) and {smean['tg learned']:.3f} on the synthetic corpus
   (tune CV F {stune['tg learned']:.3f}); bye / byebye / guide {f('bye', 'tg learned')} / {f('byebye', 'tg learned')} / {f('guide', 'tg learned')}.
   Its settings were chosen on the Bandai-Namco corpora of seeds 1–5; seed 0 and the seeds of

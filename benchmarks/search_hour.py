@@ -49,7 +49,7 @@ def instrument(retriever: GestureRetriever, totals: dict[str, list[float]]) -> N
     retriever.reducer.forward = _timed(totals, "LBG-VQ reduction", retriever.reducer.forward)
     retriever.segmenter.forward = _timed(totals, "segmentation", retriever.segmenter.forward)
     retriever._passed = _timed(totals, "prefilter", retriever._passed)
-    retriever._median_dtak = _timed(totals, "multi-scale DTAK + median", retriever._median_dtak)
+    retriever._aggregate_dtak = _timed(totals, "multi-scale DTAK + median", retriever._aggregate_dtak)
 
 
 def main() -> None:

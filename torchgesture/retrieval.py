@@ -942,7 +942,7 @@ class GestureRetriever(nn.Module):
                 ok = ok.reshape(stds.shape[:2])
             return ok & seg.mask
 
-    def _median_dtak(self, stream, starts, lengths, frames, frame_lengths, mean: bool = False) -> torch.Tensor:
+    def _aggregate_dtak(self, stream, starts, lengths, frames, frame_lengths, mean: bool = False) -> torch.Tensor:
         tau = self.aligner_(stream, starts, lengths, frames, frame_lengths)  # on the user's threads
         with torch_threads(1):
             return tau.double().mean(-1) if mean else _median(tau.double(), -1)
@@ -990,7 +990,7 @@ class GestureRetriever(nn.Module):
     def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor, frames: torch.Tensor,
                     lengths: torch.Tensor, mean: bool = False) -> torch.Tensor:
         """``(S, L)`` median (or ``mean``) DTAK against ``frames`` where ``passed``, NaN elsewhere."""
-        with torch_threads(1):  # small ops here; the DTAK kernels in _median_dtak use the user's threads
+        with torch_threads(1):  # small ops here; the DTAK kernels in _aggregate_dtak use the user's threads
             score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
             rows = passed.any(1).nonzero().flatten()
             if not len(rows):
@@ -999,7 +999,7 @@ class GestureRetriever(nn.Module):
             # every start is scored for every length; a DTAK row depends only on the rows before
             # it, so padding the end changes nothing for the segments that fit (the rest is masked)
             stream = torch.cat([stream, stream[-1:].expand(int(seg.lengths[-1]), -1)])
-        med = self._median_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths, mean)
+        med = self._aggregate_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths, mean)
         with torch_threads(1):
             score[rows] = torch.where(passed[rows], med, torch.nan)
         return score
