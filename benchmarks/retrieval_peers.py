@@ -975,6 +975,7 @@ def write_docs(results: dict, machine: str, sweep: dict | None = None, seeds: di
     bandai = results.get("bandai", ("", []))[1]
     met, words = verdict(bandai, seeds)
     today = date or datetime.date.today().isoformat()
+    cohort = GestureRetriever.default(**TG_VARIANTS["cohort"])  # the variant, as the table's words state it
     e2e = "\n\n".join(table(title, rows, E2E, peer_methods(rows)) for title, rows in results.values())
     abl = "\n\n".join(table(title, rows, ABLATION, ("MASS-seg", "DTW-seg")) for title, rows in results.values())
     totals = "\n".join(f"- {title}: " + ", ".join(f"{m} {sum(r['time'][m] for r in rows):.0f} s"
@@ -1024,8 +1025,8 @@ the tune CV F of both corpora; search F confirms): `w=1` = Zhou's step weights (
 `σ=0.1` = the paper's width on z-normalised angles, `σ=zhou` = Zhou's adaptive rule (`sigma=0.1` /
 `sigma="zhou"`); `+velocity` = the frame velocities (central differences of the unwrapped angles)
 appended to the angles as features, z-normalised with them (`velocity=True`); `cohort` = a segment's
-median DTAK minus 0.5 × its mean DTAK against 24 random windows of the streams away from the examples
-(`cohort=24`, [cohort normalisation](retrieval.md#cohort-normalisation)). Every variant keeps the other defaults (warp weight 0, contrast on).
+median DTAK minus {cohort.cohort_weight:g} × its mean DTAK against {cohort.cohort} random windows of the streams away from the examples
+(`cohort={cohort.cohort}`, [cohort normalisation](retrieval.md#cohort-normalisation)). Every variant keeps the other defaults (warp weight 0, contrast on).
 
 {variants_table(results)}
 
