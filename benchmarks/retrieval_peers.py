@@ -740,6 +740,7 @@ def main(argv=None) -> None:
 _LEARNED = learned_retriever()
 _LEARNED_CONTRAST = "with contrast" if _LEARNED.contrast else "without contrast"
 _LEARNED_COHORT = "" if _LEARNED.cohort_weight == 1 else f"{_LEARNED.cohort_weight:g} × "
+_LEARNED_COHORT_FROM = "of the segment's own session" if _LEARNED.cohort_scope == "session" else "of the streams"
 PROTOCOL = f"""\
 Every method turns each session into scored candidate spans (seconds of the original stream;
 torchgesture's never overlap, the peers' starts/ends are at least the exclusion zone apart). The decision threshold is fitted by the same 3-fold cross-validation on the
@@ -762,7 +763,7 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
   small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
   weighted frames of the target's examples against prefilter-passing windows of the unlabelled
   tune and search streams away from the examples, with the other gestures' examples as hard
-  negatives; minus {_LEARNED_COHORT}the mean of the same four DTAK against {_LEARNED.cohort} random windows of the streams
+  negatives; minus {_LEARNED_COHORT}the mean of the same four DTAK against {_LEARNED.cohort} random windows {_LEARNED_COHORT_FROM}
   away from the examples ([cohort normalisation](retrieval.md#cohort-normalisation)); no
   annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
   **tg learned seed 2**, **seed 4**: the same with `learned_retriever(seed=2)` and `seed=4` (its
@@ -853,7 +854,7 @@ def _reading(results: dict) -> str:
   segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
 - **Learned frame spaces** (`tg learned`, `retrieve --encoder-steps 60`: the mean of DTAK on the raw
   kinematic features, unweighted and weighted, and on the embeddings of two frame encoders trained from the
-  examples, minus {_LEARNED_COHORT}the same mean against {_LEARNED.cohort} random windows of the streams, contrast {'on' if _LEARNED.contrast else 'off'}) score
+  examples, minus {_LEARNED_COHORT}the same mean against {_LEARNED.cohort} random windows {_LEARNED_COHORT_FROM}, contrast {'on' if _LEARNED.contrast else 'off'}) score
   {mean['tg learned']:.3f} on Bandai-Namco (tune CV F {tune['tg learned']:.3f}) and {smean['tg learned']:.3f} on the synthetic corpus
   (tune CV F {stune['tg learned']:.3f}); bye / byebye / guide {f('bye', 'tg learned')} / {f('byebye', 'tg learned')} / {f('guide', 'tg learned')}.
   Its settings were chosen on the Bandai-Namco corpora of seeds 1–5; seed 0 and the seeds of

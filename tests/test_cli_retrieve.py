@@ -112,6 +112,11 @@ def test_cohort(corpus, tmp_path, capsys):
     with pytest.raises(SystemExit):
         retrieve(corpus, tmp_path / "none.csv", "--cohort", "-2")
     assert "expected a non-negative integer" in capsys.readouterr().err
+    assert retrieve(corpus, tmp_path / "s.csv", "--cohort", "8", "--cohort-scope", "session", "--threshold", "0.2",
+                    "--sessions", "synth_002", "--summary", str(tmp_path / "s.json")) == 0
+    assert "cohort of 8 windows per session;" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s.json").read_text())["cohort_scope"] == "session"
+    assert read_csv(tmp_path / "s.csv") != cohort  # the session's own windows, not the corpus-wide ones
 
 
 @pytest.mark.parametrize("extra, message", [

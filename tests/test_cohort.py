@@ -148,6 +148,87 @@ def test_cohort_errors(tmp_path):
         GestureRetriever.default(cohort=4).fit(tmp_path, examples, "nod", "head")
 
 
+# ------------------------------------------------------------------------------- per-session cohorts
+
+
+@pytest.fixture(scope="module")
+def by_session(corpus):
+    return GestureRetriever.default(cohort=8, cohort_scope="session").fit(corpus, corpus / "examples.csv", "shake", "head")
+
+
+def test_session_cohort_windows_come_from_the_session(by_session, corpus):
+    r = by_session
+    examples = [e for e in read_csv(corpus / "examples.csv") if e.label == "shake" or e.label in r.contrast_labels_]
+    for name in r.corpus_.names:
+        windows = r.cohort_of(name)
+        assert len(windows) == 8 and {w[0] for w in windows} == {name}
+        red, fps = r.reduction(name), r._region(name)[1]
+        for _, start, length in windows:
+            assert start + length <= len(red)
+            for e in examples:
+                if e.session == name:
+                    lo, hi = reduce_span(red, round(e.start * fps), round(e.end * fps))
+                    assert start + length <= lo or start >= hi
+    # the corpus-wide set is still drawn (for a session without room of its own), from every stream
+    assert len(r.cohort_windows_) == 8 and len({w[0] for w in r.cohort_windows_}) > 1
+    again = GestureRetriever.default(cohort=8, cohort_scope="session").fit(corpus, corpus / "examples.csv", "shake", "head")
+    assert [again.cohort_of(n) for n in again.corpus_.names] == [r.cohort_of(n) for n in r.corpus_.names]  # seeded
+
+
+def test_session_cohort_score_uses_the_sessions_own_windows(by_session, pair):
+    plain, _ = pair
+    r = by_session
+    for name in r.corpus_.names[-2:]:
+        sc, base = r.score_session(name), plain.score_session(name)
+        rows = sc.passed.any(1).nonzero().flatten()
+        stream = sc.reduction.frames.double()
+        stream = torch.cat([stream, stream[-1:].expand(int(sc.segmentation.lengths[-1]), -1)])
+        frames = [r.reduction(n).frames[s:s + ln] for n, s, ln in r.cohort_of(name)]
+        padded = torch.nn.utils.rnn.pad_sequence(frames, batch_first=True).double()
+        to_cohort = r.aligner_(stream, sc.segmentation.starts[rows], sc.segmentation.lengths, padded,
+                               torch.tensor([len(f) for f in frames])).double()
+        expected = base.score[rows] - 0.5 * to_cohort.mean(-1)
+        torch.testing.assert_close(sc.score[rows].nan_to_num(0), expected.nan_to_num(0), rtol=0, atol=1e-12)
+    # the examples' leave-one-out scores lose the cohort term of their own session
+    ex_sessions = [e.session for e in r.examples_]
+    loo = loo_scores(r.example_frames_, r.example_lengths_, r.aligner_).double()
+    for i, name in enumerate(ex_sessions):
+        frames = [r.reduction(n).frames[s:s + ln] for n, s, ln in r.cohort_of(name)]
+        padded = torch.nn.utils.rnn.pad_sequence(frames, batch_first=True).double()
+        term = pairwise_dtak(r.aligner_, r.example_frames_[i:i + 1], padded, r.example_lengths_[i:i + 1],
+                             torch.tensor([len(f) for f in frames])).double().mean()
+        torch.testing.assert_close(r.loo_scores_[i], loo[i] - 0.5 * term)
+
+
+def test_session_cohort_falls_back_to_the_corpus_where_a_session_has_no_room(tmp_path):
+    from torchgesture.io.npz import write_npz
+
+    g = torch.Generator().manual_seed(0)
+    write_npz(tmp_path / "ex.npz", {"head": torch.randn(300, 3, generator=g)}, 30.0)
+    write_npz(tmp_path / "s1.npz", {"head": torch.randn(900, 3, generator=g)}, 30.0)
+    examples = [Span(0, 5, "nod", "ex"), Span(5, 10, "nod", "ex")]  # ex is nothing but its examples
+    r = GestureRetriever.default(cohort=4, cohort_scope="session").fit(tmp_path, examples, "nod", "head")
+    assert {w[0] for w in r.cohort_of("s1")} == {"s1"}
+    assert len(r.cohort_of("ex")) == 4 and {w[0] for w in r.cohort_of("ex")} == {"s1"}  # drawn from every stream
+    assert r.cohort_of("ex") == r.cohort_windows_
+    assert torch.isfinite(r.loo_scores_).all() and math.isfinite(r.default_threshold_)
+    with pytest.raises(ValueError, match="cohort_scope must be one of 'corpus', 'session'"):
+        GestureRetriever.default(cohort_scope="stream")
+
+
+def test_session_cohort_of_another_corpus_is_drawn_from_its_own_streams(by_session, corpus, tmp_path):
+    import shutil
+
+    r = by_session
+    shutil.copy(corpus / "synth_002.bvh", tmp_path / "copy.bvh")  # synth_002 holds no example
+    found = r.search(tmp_path, threshold=-math.inf)
+    same = r.retrieve(["synth_002"], threshold=-math.inf)
+    assert found and [(d.start, d.end, d.score) for d in found] == [(d.start, d.end, d.score) for d in same]
+    assert "copy" not in r._session_cohorts  # the fitted retriever's caches stay as they were
+    clone = r.without_caches()
+    assert clone._session_cohorts == {} and clone.cohort_of("synth_002") == r.cohort_of("synth_002")
+
+
 # ------------------------------------------------------------------------------- real data
 
 

@@ -49,8 +49,8 @@ from .reduce import Reduction, TemporalReducer, original_span, reduce_span
 from .segment import MultiScaleSegmenter, Segmentation
 
 __all__ = [
-    "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "DIM_WEIGHT_RULES", "SessionScores",
-    "FoldResult", "ThresholdFit",
+    "GESTURE_REGION", "PAPER_SIGMA", "DEFAULT_SIGMA_RULE", "SIGMA_RULES", "DIM_WEIGHT_RULES", "COHORT_SCOPES",
+    "SessionScores", "FoldResult", "ThresholdFit",
     "greedy_nms", "candidate_spans", "apply_threshold", "best_threshold", "fit_threshold",
     "loo_scores", "pairwise_dtak", "examples_threshold", "cohort_windows", "GestureRetriever",
 ]
@@ -70,6 +70,8 @@ DEFAULT_WARP_WEIGHT = 0.0
 SIGMA_RULES = ("median", "zhou", "mean", "nn")
 #: The ``dim_weights`` choices of :class:`GestureRetriever` (``None``: unweighted kernel).
 DIM_WEIGHT_RULES = (None, "consistency")
+#: Where :class:`GestureRetriever`'s cohort windows come from (its ``cohort_scope``).
+COHORT_SCOPES = ("corpus", "session")
 
 
 def _median(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
@@ -561,6 +563,12 @@ class GestureRetriever(nn.Module):
             annotation is used. ``0`` (the default, the paper's score): off.
         cohort_weight: the weight of the cohort term (``≥ 0``).
         cohort_seed: the seed of the cohort windows' draw.
+        cohort_scope: where the cohort windows come from: ``"corpus"`` (the default: one set
+            for every session, drawn from all the streams) or ``"session"`` (a set per session,
+            drawn from that session's own stream, so each session's scores are normalised
+            against its own background; a session with no room for a window away from the
+            examples, e.g. one holding only the examples, takes the corpus-wide set). On the
+            learned retriever it lost on held-out real corpora (``docs/learned-retrieval.md``).
 
     Attributes (after :meth:`fit`):
         label_, region_: the target gesture and its region.
@@ -572,8 +580,10 @@ class GestureRetriever(nn.Module):
         default_threshold_: the examples-only threshold.
         aligner_, sigma_: the aligner in use and its kernel width.
         dim_weights_: ``(D,)`` the kernel's dimension weights, or ``None``.
-        cohort_windows_: ``[(session, start, length)]`` the cohort windows in reduced frames
-            (empty without ``cohort``); ``cohort_frames_``, ``cohort_lengths_`` their padded frames.
+        cohort_windows_: ``[(session, start, length)]`` the corpus-wide cohort windows in reduced
+            frames (empty without ``cohort``); ``cohort_frames_``, ``cohort_lengths_`` their padded
+            frames. :meth:`cohort_of` gives the windows that normalise a session (with
+            ``cohort_scope="session"``, its own).
         threshold_fit_: the :class:`ThresholdFit` of :meth:`fit_threshold` (or ``None``).
 
     Example (one session with a nod every 10 s; two of them are the examples)::
@@ -596,7 +606,8 @@ class GestureRetriever(nn.Module):
                  contrast_labels: Sequence[str] | None = None, default_quantile: float = 0.1,
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
                  detrend_s: float | None = None, velocity: bool = False, features: str | Mapping[str, str] = "angles",
-                 dim_weights: str | None = None, cohort: int = 0, cohort_weight: float = 0.5, cohort_seed: int = 0):
+                 dim_weights: str | None = None, cohort: int = 0, cohort_weight: float = 0.5, cohort_seed: int = 0,
+                 cohort_scope: str = "corpus"):
         super().__init__()
         self.reducer = reducer
         self.segmenter = segmenter
@@ -636,11 +647,15 @@ class GestureRetriever(nn.Module):
             raise ValueError(f"cohort must be a number of windows >= 0, got {cohort!r}")
         if not (math.isfinite(cohort_weight) and cohort_weight >= 0):
             raise ValueError(f"cohort_weight must be a finite number >= 0, got {cohort_weight!r}")
+        if cohort_scope not in COHORT_SCOPES:
+            raise ValueError(f"cohort_scope must be one of {', '.join(map(repr, COHORT_SCOPES))}, got {cohort_scope!r}")
         self.cohort, self.cohort_weight, self.cohort_seed = cohort, float(cohort_weight), int(cohort_seed)
+        self.cohort_scope = cohort_scope
         self.threshold_fit_: ThresholdFit | None = None
         self._streams: dict[str, tuple[torch.Tensor, float]] = {}
         self._reductions: dict[str, Reduction] = {}
         self._scores: dict[str, SessionScores] = {}
+        self._session_cohorts: dict[str, tuple[list[tuple[str, int, int]], torch.Tensor, torch.Tensor]] = {}
 
     @classmethod
     def default(cls, sigma: float | str = DEFAULT_SIGMA_RULE, n_codes: int = 32, max_gap: int = 5, start_step: int = 5,
@@ -880,11 +895,15 @@ class GestureRetriever(nn.Module):
         self.sigma_ = float(self.aligner_.sigma)
         self._draw_cohort(used)
         if len(ex) > 1:
-            self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_)
-            if self.cohort:  # an example's score as a found segment's: minus its cohort term
-                to_cohort = pairwise_dtak(self.aligner_, self.example_frames_, self.cohort_frames_,
-                                          self.example_lengths_, self.cohort_lengths_).double()
-                self.loo_scores_ = self.loo_scores_ - self.cohort_weight * to_cohort.mean(1)
+            self.loo_scores_ = loo_scores(self.example_frames_, self.example_lengths_, self.aligner_).double()
+            if self.cohort:  # an example's score as a found segment's: minus its session's cohort term
+                sessions = [s.session for s in target]
+                for name in dict.fromkeys(sessions):
+                    rows = torch.tensor([i for i, n in enumerate(sessions) if n == name])
+                    _, frames, lengths = self._cohort(name)
+                    to_cohort = pairwise_dtak(self.aligner_, self.example_frames_[rows], frames,
+                                              self.example_lengths_[rows], lengths).double()
+                    self.loo_scores_[rows] -= self.cohort_weight * to_cohort.mean(1)
             self.default_threshold_ = examples_threshold(self.loo_scores_, self.default_quantile, self.default_factor)
         else:  # one example has no leave-one-out score, so no examples-only threshold: tune or give one
             self.loo_scores_ = torch.zeros(0, dtype=torch.float64)
@@ -893,25 +912,58 @@ class GestureRetriever(nn.Module):
 
     def _draw_cohort(self, examples: Sequence[Span]) -> None:
         """Set ``cohort_windows_``, ``cohort_frames_`` and ``cohort_lengths_``: ``cohort`` random
-        windows of the reduced streams of every session with the region, away from ``examples``."""
+        windows of the reduced streams of every session with the region, away from ``examples``
+        (kept for the per-session draws of ``cohort_scope="session"``, :meth:`cohort_of`)."""
         self.cohort_windows_ = []
         self.cohort_frames_ = self.cohort_lengths_ = None
+        self._cohort_examples = list(examples)
+        self._session_cohorts.clear()
         if not self.cohort:
             return
         names = [n for n in self.corpus_.names if self.has_region(n)]
-        exclude = []
-        for name in names:
-            red, fps = self.reduction(name), self._region(name)[1]
-            exclude.append([reduce_span(red, round(s.start * fps), round(s.end * fps))
-                            for s in examples if s.session == name])
         try:
             drawn = cohort_windows([len(self.reduction(n)) for n in names], self.example_lengths_.tolist(),
-                                   self.cohort, self.cohort_seed, exclude)
+                                   self.cohort, self.cohort_seed, [self._example_ranges(n) for n in names])
         except ValueError as err:
             raise FormatError(self.corpus_.root, f"cannot draw {self.cohort} cohort windows: {err}") from None
         self.cohort_windows_ = [(names[k], start, length) for k, start, length in drawn]
         self.cohort_frames_, self.cohort_lengths_ = _pad(
             [self.reduction(n).frames[start:start + length] for n, start, length in self.cohort_windows_])
+
+    def _example_ranges(self, name: str) -> list[tuple[int, int]]:
+        """The ``[lo, hi)`` reduced-frame ranges of session ``name`` that cohort windows avoid."""
+        red, fps = self.reduction(name), self._region(name)[1]
+        return [reduce_span(red, round(s.start * fps), round(s.end * fps))
+                for s in self._cohort_examples if s.session == name]
+
+    def cohort_of(self, name: str) -> list[tuple[str, int, int]]:
+        """The cohort windows ``[(session, start, length)]`` (reduced frames) that normalise
+        session ``name``'s scores (empty without ``cohort``): ``cohort_windows_``, or with
+        ``cohort_scope="session"`` ``cohort`` windows of the session's own stream away from the
+        examples in it (seeded by ``cohort_seed``, drawn when first asked for), and
+        ``cohort_windows_`` where the stream has no room for them."""
+        self._check_fitted()
+        if not self.cohort:
+            return []
+        return self._cohort(name)[0]
+
+    def _cohort(self, name: str) -> tuple[list[tuple[str, int, int]], torch.Tensor, torch.Tensor]:
+        """:meth:`cohort_of` ``(name)`` with its padded frames and lengths."""
+        if self.cohort_scope == "corpus":
+            return self.cohort_windows_, self.cohort_frames_, self.cohort_lengths_
+        cached = self._session_cohorts.get(name)
+        if cached is None:
+            red = self.reduction(name)
+            try:
+                drawn = cohort_windows([len(red)], self.example_lengths_.tolist(), self.cohort, self.cohort_seed,
+                                       [self._example_ranges(name)])
+            except ValueError:  # no room away from the examples (a session of nothing else): the corpus-wide set
+                cached = self.cohort_windows_, self.cohort_frames_, self.cohort_lengths_
+            else:
+                windows = [(name, start, length) for _, start, length in drawn]
+                cached = (windows, *_pad([red.frames[start:start + length] for _, start, length in windows]))
+            self._session_cohorts[name] = cached
+        return cached
 
     def _rule_sigma(self, frames: torch.Tensor) -> float:
         """``sigma_rule``'s kernel width (times ``sigma_factor``) on padded example ``frames``
@@ -974,8 +1026,7 @@ class GestureRetriever(nn.Module):
             score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
             offset = None
             if self.cohort:
-                offset = self.cohort_weight * self._score_rows(red, seg, passed, self.cohort_frames_,
-                                                               self.cohort_lengths_, mean=True)
+                offset = self.cohort_weight * self._score_rows(red, seg, passed, *self._cohort(name)[1:], mean=True)
                 score = score - offset
             result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score,
                                    cohort_offset=offset)
@@ -1097,8 +1148,9 @@ class GestureRetriever(nn.Module):
                threshold: float | None = None, contrast: bool | None = None, progress: bool = False) -> list[Span]:
         """Run this fitted detector over the sessions of another corpus, e.g. synthesized motion.
 
-        The same examples, normalisation, prefilter, σ and :attr:`decision_threshold` as
-        :meth:`retrieve`; the fitted corpus and its caches are left as they are.
+        The same examples, normalisation, prefilter, σ, cohort and :attr:`decision_threshold` as
+        :meth:`retrieve` (with ``cohort_scope="session"``, each session's cohort is drawn from its
+        own stream); the fitted corpus and its caches are left as they are.
 
         Args:
             corpus: a :class:`~torchgesture.io.Corpus` or its directory.
@@ -1110,6 +1162,7 @@ class GestureRetriever(nn.Module):
         self._check_fitted()
         other = self.without_caches()
         other.corpus_ = corpus if isinstance(corpus, Corpus) else Corpus(corpus)
+        other._cohort_examples = []  # the examples are the fitted corpus's, not in this one
         return other.retrieve(sessions, threshold, contrast, progress)
 
     def without_caches(self) -> "GestureRetriever":
@@ -1117,13 +1170,13 @@ class GestureRetriever(nn.Module):
         reductions, scores), e.g. to search another corpus or to ship the retriever to other
         processes; every session it scores is recomputed (the reduction has no randomness)."""
         other = copy.copy(self)
-        other._streams, other._reductions, other._scores = {}, {}, {}
+        other._streams, other._reductions, other._scores, other._session_cohorts = {}, {}, {}, {}
         return other
 
     def forget(self, name: str) -> None:
         """Drop one session's cached stream, reduction and scores (a later call recomputes them),
         e.g. to keep memory at one session's worth while scoring a long list."""
-        for cache in (self._streams, self._reductions, self._scores):
+        for cache in (self._streams, self._reductions, self._scores, self._session_cohorts):
             cache.pop(name, None)
 
     def forward(self, name: str) -> list[Span]:

@@ -76,6 +76,10 @@ def add_arguments(parser) -> None:
                              "0.5 (1 with --encoder-steps) x its mean DTAK against N random windows of the corpus's "
                              "streams, away from the examples (segments like any stretch of the streams lose score; "
                              "no annotation used). Default 0 (off), and 24 with --encoder-steps (docs/retrieval.md)")
+    parser.add_argument("--cohort-scope", choices=("corpus", "session"), default=None,
+                        help="where the cohort windows come from: corpus (one set drawn from every stream) or session "
+                             "(each session's own set, from its own stream: every session's scores are normalised "
+                             "against its own background). Default corpus (docs/retrieval.md)")
     parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
@@ -161,6 +165,8 @@ def run(args) -> int:
         options["contrast"] = args.contrast
     if args.cohort is not None:  # else each retriever's default
         options["cohort"] = args.cohort
+    if args.cohort_scope is not None:
+        options["cohort_scope"] = args.cohort_scope
     if args.detrend is not None and not args.detrend > 0:
         raise FormatError("--detrend", f"expected a positive number of seconds, got {args.detrend}")
     if args.early_stopping and args.encoder_steps is None:
@@ -221,16 +227,18 @@ def run(args) -> int:
                    "warp_weight": warp, "encoder_steps": args.encoder_steps, "early_stopping": args.early_stopping,
                    "velocity": retriever.velocity, "features": retriever.features_, "dim_weights": None if retriever.dim_weights_ is None
                    else [round(w, 4) for w in retriever.dim_weights_.tolist()],
-                   "contrast": contrast, "cohort": retriever.cohort, "sessions": list(sessions), "minutes_searched": minutes,
+                   "contrast": contrast, "cohort": retriever.cohort,
+                   "cohort_scope": retriever.cohort_scope, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    per_session = " per session" if retriever.cohort_scope == "session" else ""
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
           f"warp weight {warp:g}; {'kinematic features; ' if retriever.features_ == 'kinematic' else ''}"
           f"{'consistency-weighted dimensions; ' if retriever.dim_weights_ is not None else ''}"
           f"contrast {'on' if contrast else 'off'}; "
-          f"{f'cohort of {retriever.cohort} windows; ' if retriever.cohort else ''}"
+          f"{f'cohort of {retriever.cohort} windows{per_session}; ' if retriever.cohort else ''}"
           f"{f'learned encoder ({args.encoder_steps} steps{_stopped(retriever)}); ' if args.encoder_steps else ''}"
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
     return 0
