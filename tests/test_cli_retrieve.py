@@ -100,6 +100,14 @@ def test_learned_encoder(corpus, tmp_path, capsys):
     assert "expected a positive integer" in capsys.readouterr().err and not (tmp_path / "none.csv").exists()
 
 
+def test_choices_mirror_the_library():
+    """The parser names the library's choices without importing it; the copies must agree."""
+    from torchgesture import distributed_retrieval, retrieval
+    from torchgesture.cli import retrieve as cli
+
+    assert cli.COHORT_SCOPES == retrieval.COHORT_SCOPES and cli.STRATEGIES == distributed_retrieval.STRATEGIES
+
+
 def test_cohort(corpus, tmp_path, capsys):
     assert retrieve(corpus, tmp_path / "c.csv", "--cohort", "8", "--threshold", "0.2", "--sessions", "synth_002",
                     "--summary", str(tmp_path / "c.json")) == 0

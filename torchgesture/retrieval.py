@@ -922,13 +922,17 @@ class GestureRetriever(nn.Module):
             return
         names = [n for n in self.corpus_.names if self.has_region(n)]
         try:
-            drawn = cohort_windows([len(self.reduction(n)) for n in names], self.example_lengths_.tolist(),
-                                   self.cohort, self.cohort_seed, [self._example_ranges(n) for n in names])
+            self.cohort_windows_, self.cohort_frames_, self.cohort_lengths_ = self._draw_windows(names)
         except ValueError as err:
             raise FormatError(self.corpus_.root, f"cannot draw {self.cohort} cohort windows: {err}") from None
-        self.cohort_windows_ = [(names[k], start, length) for k, start, length in drawn]
-        self.cohort_frames_, self.cohort_lengths_ = _pad(
-            [self.reduction(n).frames[start:start + length] for n, start, length in self.cohort_windows_])
+
+    def _draw_windows(self, names: list[str]) -> tuple[list[tuple[str, int, int]], torch.Tensor, torch.Tensor]:
+        """``cohort`` seeded windows of the reduced streams of ``names`` away from the examples
+        (:func:`cohort_windows`, which raises ``ValueError`` without room), and their padded frames."""
+        drawn = cohort_windows([len(self.reduction(n)) for n in names], self.example_lengths_.tolist(),
+                               self.cohort, self.cohort_seed, [self._example_ranges(n) for n in names])
+        windows = [(names[k], start, length) for k, start, length in drawn]
+        return (windows, *_pad([self.reduction(n).frames[start:start + length] for n, start, length in windows]))
 
     def _example_ranges(self, name: str) -> list[tuple[int, int]]:
         """The ``[lo, hi)`` reduced-frame ranges of session ``name`` that cohort windows avoid."""
@@ -953,15 +957,10 @@ class GestureRetriever(nn.Module):
             return self.cohort_windows_, self.cohort_frames_, self.cohort_lengths_
         cached = self._session_cohorts.get(name)
         if cached is None:
-            red = self.reduction(name)
             try:
-                drawn = cohort_windows([len(red)], self.example_lengths_.tolist(), self.cohort, self.cohort_seed,
-                                       [self._example_ranges(name)])
+                cached = self._draw_windows([name])
             except ValueError:  # no room away from the examples (a session of nothing else): the corpus-wide set
                 cached = self.cohort_windows_, self.cohort_frames_, self.cohort_lengths_
-            else:
-                windows = [(name, start, length) for _, start, length in drawn]
-                cached = (windows, *_pad([red.frames[start:start + length] for _, start, length in windows]))
             self._session_cohorts[name] = cached
         return cached
 

@@ -25,6 +25,8 @@ from ._args import count, positive_int, unit
 NAME = "retrieve"
 #: --strategy values (torchgesture.distributed_retrieval.STRATEGIES, without importing Lightning here)
 STRATEGIES = ("auto", "ddp", "ddp_spawn")
+#: --cohort-scope values (torchgesture.retrieval.COHORT_SCOPES, without importing torch here)
+COHORT_SCOPES = ("corpus", "session")
 HELP = "retrieve a gesture from a few examples: reduction, multi-scale windows, one-class SVM, DTAK"
 
 
@@ -76,7 +78,7 @@ def add_arguments(parser) -> None:
                              "0.5 (1 with --encoder-steps) x its mean DTAK against N random windows of the corpus's "
                              "streams, away from the examples (segments like any stretch of the streams lose score; "
                              "no annotation used). Default 0 (off), and 24 with --encoder-steps (docs/retrieval.md)")
-    parser.add_argument("--cohort-scope", choices=("corpus", "session"), default=None,
+    parser.add_argument("--cohort-scope", choices=COHORT_SCOPES, default=None,
                         help="where the cohort windows come from: corpus (one set drawn from every stream) or session "
                              "(each session's own set, from its own stream: every session's scores are normalised "
                              "against its own background). Default corpus (docs/retrieval.md)")
