@@ -738,7 +738,8 @@ def main(argv=None) -> None:
 
 #: the learned retriever's defaults, as the method descriptions below state them
 _LEARNED = learned_retriever()
-_LEARNED_CONTRAST = "with contrast" if _LEARNED.contrast else "without contrast"
+_LEARNED_CONTRAST = ("without contrast" if not _LEARNED.contrast else "with contrast" if not _LEARNED.contrast_margin
+                     else f"with contrast (margin {_LEARNED.contrast_margin:g})")
 _LEARNED_COHORT = "" if _LEARNED.cohort_weight == 1 else f"{_LEARNED.cohort_weight:g} × "
 _LEARNED_COHORT_FROM = "of the segment's own session" if _LEARNED.cohort_scope == "session" else "of the streams"
 PROTOCOL = f"""\

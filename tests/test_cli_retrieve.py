@@ -102,10 +102,16 @@ def test_learned_encoder(corpus, tmp_path, capsys):
 
 def test_choices_mirror_the_library():
     """The parser names the library's choices without importing it; the copies must agree."""
+    import inspect
+
     from torchgesture import distributed_retrieval, retrieval
     from torchgesture.cli import retrieve as cli
+    from torchgesture.models.encoder import learned_retriever
 
     assert cli.COHORT_SCOPES == retrieval.COHORT_SCOPES and cli.STRATEGIES == distributed_retrieval.STRATEGIES
+    for name, function in (("plain", retrieval.GestureRetriever.__init__), ("learned", learned_retriever)):
+        defaults = inspect.signature(function).parameters
+        assert cli.COHORT_DEFAULTS[name] == (defaults["cohort"].default, defaults["cohort_weight"].default), name
 
 
 def test_cohort(corpus, tmp_path, capsys):
@@ -127,11 +133,23 @@ def test_cohort(corpus, tmp_path, capsys):
     assert read_csv(tmp_path / "s.csv") != cohort  # the session's own windows, not the corpus-wide ones
 
 
+def test_contrast_margin(corpus, tmp_path, capsys):
+    assert retrieve(corpus, tmp_path / "m.csv", "--contrast-margin", "0.05", "--threshold", "0.2", "--sessions",
+                    "synth_002", "--summary", str(tmp_path / "m.json")) == 0
+    assert "contrast on (margin 0.05);" in capsys.readouterr().out
+    assert json.loads((tmp_path / "m.json").read_text())["contrast_margin"] == 0.05
+    assert retrieve(corpus, tmp_path / "p.csv", "--threshold", "0.2", "--sessions", "synth_002") == 0
+    assert "contrast on;" in capsys.readouterr().out
+    strict, plain = read_csv(tmp_path / "m.csv"), read_csv(tmp_path / "p.csv")
+    assert strict and len(strict) < len(plain)  # the shakes that only just beat the nods are dropped
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--gesture", "wave"], "no examples labelled 'wave' (labels present: nod, regress, shake, so_what, to_fro)"),
     (["--sessions", "synth_009"], "--sessions names unknown session(s) synth_009"),
     (["--sigma", "wide"], "expected a positive number or one of median"),
     (["--detrend", "-1"], "expected a positive number of seconds"),
+    (["--contrast-margin", "nan"], "--contrast-margin: expected a finite number, got nan"),
 ])
 def test_bad_input_exits_2(corpus, tmp_path, capsys, extra, message):
     args = ["retrieve", str(corpus), "--examples", str(corpus / "examples.csv"), "--gesture", "shake",

@@ -285,6 +285,82 @@ def test_contrast_on_and_off(fitted, corpus):
     assert on.f > 0.3 and off.f > 0.3
 
 
+def _count_calls(module: torch.nn.Module) -> list[int]:
+    """Patch ``module.forward`` to record the number of examples of each call."""
+    calls, forward = [], module.forward
+
+    def counted(stream, starts, lengths, examples, example_lengths=None):
+        calls.append(examples.shape[0])
+        return forward(stream, starts, lengths, examples, example_lengths)
+
+    module.forward = counted
+    return calls
+
+
+@pytest.mark.parametrize("encoded", [False, True], ids=["raw", "encoded"])
+def test_one_dtak_call_scores_the_examples_cohort_and_contrast(corpus, encoded):
+    """score_session runs one aligner call for every reference set (the stream is encoded once),
+    and each set's scores equal those of a call of its own; contrast asked for later adds one call."""
+    from torchgesture.models.encoder import FrameEncoder, attach_encoder
+
+    r = GestureRetriever.default(cohort=8, cohort_weight=0.5).fit(corpus, corpus / "examples.csv", "shake", "head")
+    if encoded:
+        torch.manual_seed(0)
+        attach_encoder(r, FrameEncoder(3, dim=4))
+    later = copy.deepcopy(r)
+    calls = _count_calls(r.aligner_)
+    sc = r.score_session("synth_002", contrast=True)
+    n_contrast = r.contrast_frames_["nod"][0].shape[0]
+    assert calls == [len(r.examples_) + 8 + n_contrast]
+
+    rows = sc.passed.any(1).nonzero().flatten()
+    stream = sc.reduction.frames.double()
+    stream = torch.cat([stream, stream[-1:].expand(int(sc.segmentation.lengths[-1]), -1)])
+
+    def alone(frames, lengths):
+        return r.aligner_(stream, sc.segmentation.starts[rows], sc.segmentation.lengths, frames, lengths).double()
+
+    def median(tau):  # the mean of the two middle values for an even count
+        n = tau.shape[-1]
+        return tau.sort(-1).values[..., (n - 1) // 2:n // 2 + 1].mean(-1)
+
+    offset = 0.5 * alone(r.cohort_frames_, r.cohort_lengths_).mean(-1)
+    expected = {"score": median(alone(r.example_frames_, r.example_lengths_)) - offset,
+                "nod": median(alone(*r.contrast_frames_["nod"])) - offset}
+    atol = 1e-6 if encoded else 1e-9  # the encoder runs in float32: padded otherwise, its last bits move
+    for got, want in ((sc.score[rows], expected["score"]), (sc.contrast["nod"][rows], expected["nod"])):
+        ok = sc.passed[rows]
+        torch.testing.assert_close(got[ok], want[ok], rtol=0, atol=atol)
+        assert torch.isnan(got[~ok]).all()
+
+    calls = _count_calls(later.aligner_)
+    first = later.score_session("synth_002", contrast=False)
+    assert calls == [len(r.examples_) + 8] and not first.contrast
+    again = later.score_session("synth_002", contrast=True)
+    assert calls == [len(r.examples_) + 8, n_contrast] and again is first
+    torch.testing.assert_close(again.contrast["nod"].nan_to_num(0), sc.contrast["nod"].nan_to_num(0), rtol=0, atol=atol)
+    torch.testing.assert_close(again.score.nan_to_num(0), sc.score.nan_to_num(0), rtol=0, atol=atol)
+
+
+def test_contrast_margin_rejects_segments_the_target_wins_by_less(fitted, corpus):
+    r = copy.deepcopy(fitted["shake"])
+    sc = r.score_session("synth_002", contrast=True)
+    assert sc.contrast_margin == 0.0
+    plain = sc.eligible(True)
+    lead = sc.score - sc.contrast["nod"]  # how far the target is ahead where both are scored
+    r.contrast_margin = 0.05
+    sc = r.score_session("synth_002", contrast=True)  # the cached scores take the retriever's margin
+    strict = sc.eligible(True)
+    assert sc.contrast_margin == 0.05 and torch.equal(strict, plain & ~(lead < 0.05))
+    assert 0 < strict.sum() < plain.sum()
+    assert torch.equal(sc.eligible(False), plain | sc.eligible(False))  # no contrast: the margin plays no part
+    assert len(r.candidates("synth_002", contrast=True)) <= len(r.candidates("synth_002", contrast=False))
+    r.contrast_margin = -math.inf  # every segment the prefilter passes
+    assert torch.equal(r.score_session("synth_002").eligible(True), r.score_session("synth_002").eligible(False))
+    with pytest.raises(ValueError, match="contrast_margin must be a finite number"):
+        GestureRetriever.default(contrast_margin=math.nan)
+
+
 def test_paper_sigma_and_detrending(corpus):
     r = GestureRetriever.default(sigma=0.1).fit(corpus, corpus / "examples.csv", "shake", "head")
     assert r.sigma_ == 0.1 and r.loo_scores_.max() < 0.5  # 0.1 is a narrow kernel on z-scores

@@ -38,6 +38,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from ._runtime import torch_threads
 from .errors import FormatError
@@ -107,6 +108,8 @@ class SessionScores:
             cohort windows (NaN where not passed), or ``None`` without a cohort. It is subtracted
             from ``score`` and from every contrast score alike, so the contrast rule compares the
             median DTAK as without it.
+        contrast_margin: by how much the target's score must exceed every other gesture's for the
+            segment to stay a candidate under contrast (the retriever's ``contrast_margin``).
     """
 
     session: str
@@ -118,6 +121,7 @@ class SessionScores:
     score: torch.Tensor
     contrast: dict[str, torch.Tensor] = dataclasses.field(default_factory=dict)
     cohort_offset: torch.Tensor | None = None
+    contrast_margin: float = 0.0
 
     @property
     def n_frames(self) -> int:
@@ -133,11 +137,11 @@ class SessionScores:
 
     def eligible(self, contrast: bool = True) -> torch.Tensor:
         """``(S, L)`` bool: passed, scored, and (with ``contrast``) not closer to another gesture,
-        i.e. no other gesture's median DTAK exceeds the target's."""
+        i.e. no other gesture's median DTAK plus ``contrast_margin`` exceeds the target's."""
         ok = self.passed & torch.isfinite(self.score)
         if contrast:
             for other in self.contrast.values():
-                ok &= ~(other > self.score)
+                ok &= ~(other + self.contrast_margin > self.score)
         return ok
 
     def seconds(self, start_index: torch.Tensor, length_index: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -526,6 +530,9 @@ class GestureRetriever(nn.Module):
         threshold: a fixed decision threshold (overrides the fitted ones).
         contrast: reject segments closer to another gesture of the region (when the examples hold
             any).
+        contrast_margin: with ``contrast``, also reject a segment whose median DTAK against the
+            target's examples exceeds another gesture's by less than this (``0``: the paper's
+            rule, the highest similarity wins; ``docs/retrieval.md``).
         contrast_labels: the other gestures to contrast with; ``None``: every other label of the
             examples except those :data:`GESTURE_REGION` puts in another region.
         default_quantile, default_factor: when neither ``threshold`` nor :meth:`fit_threshold`
@@ -607,7 +614,7 @@ class GestureRetriever(nn.Module):
                  default_factor: float = 0.9, sigma_rule: str | None = None, sigma_factor: float = 1.0,
                  detrend_s: float | None = None, velocity: bool = False, features: str | Mapping[str, str] = "angles",
                  dim_weights: str | None = None, cohort: int = 0, cohort_weight: float = 0.5, cohort_seed: int = 0,
-                 cohort_scope: str = "corpus"):
+                 cohort_scope: str = "corpus", contrast_margin: float = 0.0):
         super().__init__()
         self.reducer = reducer
         self.segmenter = segmenter
@@ -619,6 +626,9 @@ class GestureRetriever(nn.Module):
         self.threshold = threshold
         self.contrast = contrast
         self.contrast_labels = None if contrast_labels is None else tuple(contrast_labels)
+        if not (isinstance(contrast_margin, (int, float)) and math.isfinite(contrast_margin)):
+            raise ValueError(f"contrast_margin must be a finite number, got {contrast_margin!r}")
+        self.contrast_margin = float(contrast_margin)
         if not 0.0 <= default_quantile <= 1.0:
             raise ValueError(f"default_quantile must be in [0, 1], got {default_quantile}")
         if not default_factor > 0:
@@ -993,10 +1003,15 @@ class GestureRetriever(nn.Module):
                 ok = ok.reshape(stds.shape[:2])
             return ok & seg.mask
 
-    def _aggregate_dtak(self, stream, starts, lengths, frames, frame_lengths, mean: bool = False) -> torch.Tensor:
-        tau = self.aligner_(stream, starts, lengths, frames, frame_lengths)  # on the user's threads
+    def _aggregate_dtak(self, stream: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor,
+                        sets: Sequence[tuple[torch.Tensor, torch.Tensor, bool]]) -> list[torch.Tensor]:
+        """One DTAK call against the frames of every reference set ``(frames (E, Ly, D), lengths
+        (E,), mean)``, then each set's ``(S, L)`` median (or ``mean``) over its own columns."""
+        frames = torch.cat([F.pad(f, (0, 0, 0, max(g.shape[1] for g, _, _ in sets) - f.shape[1])) for f, _, _ in sets])
+        tau = self.aligner_(stream, starts, lengths, frames, torch.cat([n for _, n, _ in sets]))  # the user's threads
         with torch_threads(1):
-            return tau.double().mean(-1) if mean else _median(tau.double(), -1)
+            parts = tau.double().split([len(n) for _, n, _ in sets], -1)
+            return [part.mean(-1) if mean else _median(part, -1) for part, (_, _, mean) in zip(parts, sets)]
 
     def prefiltered(self, name: str) -> tuple[Reduction, Segmentation, torch.Tensor]:
         """The session's reduction, its candidate segments and the ``(S, L)`` bool mask of those the
@@ -1011,7 +1026,8 @@ class GestureRetriever(nn.Module):
         """Reduce, segment, prefilter and score one session (cached per session).
 
         DTAK runs once over every start point with at least one segment the prefilter passes
-        (all lengths at once, :func:`~torchgesture.dtak.multiscale_dtak`); the rest is masked.
+        (all lengths at once, :func:`~torchgesture.dtak.multiscale_dtak`), against the examples,
+        the cohort windows and the contrast gestures' examples in one call; the rest is masked.
         The contrast gestures are scored too when ``contrast`` (default: the ``contrast``
         setting) is on, and added to the cached scores when a later call asks for them. With a
         ``cohort``, ``cohort_weight`` × the mean DTAK against the cohort windows is subtracted from
@@ -1020,39 +1036,47 @@ class GestureRetriever(nn.Module):
         self._check_fitted()
         contrast = self.contrast if contrast is None else contrast
         result = self._scores.get(name)
+        wanted = [c for c in self.contrast_frames_ if contrast and (result is None or c not in result.contrast)]
+        sets = [(*self.contrast_frames_[c], False) for c in wanted]
+        scores = []
         if result is None:
             red, seg, passed = self.prefiltered(name)
-            score = self._score_rows(red, seg, passed, self.example_frames_, self.example_lengths_)
-            offset = None
-            if self.cohort:
-                offset = self.cohort_weight * self._score_rows(red, seg, passed, *self._cohort(name)[1:], mean=True)
-                score = score - offset
-            result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed, score,
-                                   cohort_offset=offset)
+            cohort = [(*self._cohort(name)[1:], True)] if self.cohort else []
+            score, *scores = self._score_rows(red, seg, passed, [(self.example_frames_, self.example_lengths_, False),
+                                                                 *cohort, *sets])
+            offset = self.cohort_weight * scores.pop(0) if self.cohort else None
+            result = SessionScores(name, self.label_, self._region(name)[1], red, seg, passed,
+                                   score if offset is None else score - offset, cohort_offset=offset)
             self._scores[name] = result
-        if contrast:
-            for c, (f, n) in self.contrast_frames_.items():
-                if c not in result.contrast:
-                    other = self._score_rows(result.reduction, result.segmentation, result.passed, f, n)
-                    result.contrast[c] = other if result.cohort_offset is None else other - result.cohort_offset
+        elif sets:
+            scores = self._score_rows(result.reduction, result.segmentation, result.passed, sets)
+        for c, other in zip(wanted, scores):
+            result.contrast[c] = other if result.cohort_offset is None else other - result.cohort_offset
+        result.contrast_margin = self.contrast_margin  # a setting, not a score: follows the retriever
         return result
 
-    def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor, frames: torch.Tensor,
-                    lengths: torch.Tensor, mean: bool = False) -> torch.Tensor:
-        """``(S, L)`` median (or ``mean``) DTAK against ``frames`` where ``passed``, NaN elsewhere."""
+    def _score_rows(self, red: Reduction, seg: Segmentation, passed: torch.Tensor,
+                    sets: Sequence[tuple[torch.Tensor, torch.Tensor, bool]]) -> list[torch.Tensor]:
+        """For each reference set ``(frames (E, Ly, D), lengths (E,), mean)``, the ``(S, L)`` median
+        (or ``mean``) DTAK against its frames where ``passed``, NaN elsewhere.
+
+        The sets share one DTAK call, so the stream is read once (and encoded once by a learned
+        aligner); its ``(S, L, ΣE)`` output holds every set's columns at once.
+        """
         with torch_threads(1):  # small ops here; the DTAK kernels in _aggregate_dtak use the user's threads
-            score = torch.full(passed.shape, torch.nan, dtype=torch.float64)
+            scores = [torch.full(passed.shape, torch.nan, dtype=torch.float64) for _ in sets]
             rows = passed.any(1).nonzero().flatten()
             if not len(rows):
-                return score
+                return scores
             stream = red.frames.double()
             # every start is scored for every length; a DTAK row depends only on the rows before
             # it, so padding the end changes nothing for the segments that fit (the rest is masked)
             stream = torch.cat([stream, stream[-1:].expand(int(seg.lengths[-1]), -1)])
-        med = self._aggregate_dtak(stream, seg.starts[rows], seg.lengths, frames, lengths, mean)
+        aggregated = self._aggregate_dtak(stream, seg.starts[rows], seg.lengths, sets)
         with torch_threads(1):
-            score[rows] = torch.where(passed[rows], med, torch.nan)
-        return score
+            for score, agg in zip(scores, aggregated):
+                score[rows] = torch.where(passed[rows], agg, torch.nan)
+        return scores
 
     def candidates(self, name: str, contrast: bool | None = None) -> list[Span]:
         """The suppressed, scored candidates of one session before the threshold."""

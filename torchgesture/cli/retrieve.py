@@ -27,6 +27,9 @@ NAME = "retrieve"
 STRATEGIES = ("auto", "ddp", "ddp_spawn")
 #: --cohort-scope values (torchgesture.retrieval.COHORT_SCOPES, without importing torch here)
 COHORT_SCOPES = ("corpus", "session")
+#: --cohort's defaults (GestureRetriever's cohort and cohort_weight, and learned_retriever's), named
+#: here for the help without importing torch; a test checks them against the library
+COHORT_DEFAULTS = {"plain": (0, 0.5), "learned": (24, 1.0)}
 HELP = "retrieve a gesture from a few examples: reduction, multi-scale windows, one-class SVM, DTAK"
 
 
@@ -73,11 +76,13 @@ def add_arguments(parser) -> None:
                              "variance in the examples is motion rather than posture differences between them "
                              "(raised the search F on real and synthetic corpora, docs/retrieval.md); "
                              "default none, and consistency with --encoder-steps")
+    (plain_n, plain_w), (learned_n, learned_w) = COHORT_DEFAULTS["plain"], COHORT_DEFAULTS["learned"]
     parser.add_argument("--cohort", type=count, default=None, metavar="N",
-                        help="cohort normalisation: score a segment by its median DTAK against the examples minus "
-                             "0.5 (1 with --encoder-steps) x its mean DTAK against N random windows of the corpus's "
-                             "streams, away from the examples (segments like any stretch of the streams lose score; "
-                             "no annotation used). Default 0 (off), and 24 with --encoder-steps (docs/retrieval.md)")
+                        help=f"cohort normalisation: score a segment by its median DTAK against the examples minus "
+                             f"{plain_w:g} ({learned_w:g} with --encoder-steps) x its mean DTAK against N random "
+                             f"windows of the corpus's streams, away from the examples (segments like any stretch of "
+                             f"the streams lose score; no annotation used). Default {plain_n} (off), and "
+                             f"{learned_n} with --encoder-steps (docs/retrieval.md)")
     parser.add_argument("--cohort-scope", choices=COHORT_SCOPES, default=None,
                         help="where the cohort windows come from: corpus (one set drawn from every stream) or session "
                              "(each session's own set, from its own stream: every session's scores are normalised "
@@ -86,6 +91,9 @@ def add_arguments(parser) -> None:
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
                         help="reject segments closer to another gesture's examples (default: on; --no-contrast turns it off)")
+    parser.add_argument("--contrast-margin", type=float, default=None, metavar="X",
+                        help="with contrast, also reject a segment whose median DTAK against the target's examples "
+                             "exceeds another gesture's by less than X (default 0: the highest similarity wins)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
     parser.add_argument("--summary", metavar="JSON",
                         help="also write the run's figures as JSON: threshold and how it was chosen, sigma, "
@@ -130,6 +138,7 @@ def _stopped(retriever) -> str:
 
 def run(args) -> int:
     import json
+    import math
     import time
 
     from tqdm import tqdm
@@ -165,6 +174,10 @@ def run(args) -> int:
         options["warp_weight"] = args.warp_weight
     if args.contrast is not None:
         options["contrast"] = args.contrast
+    if args.contrast_margin is not None:
+        if not math.isfinite(args.contrast_margin):
+            raise FormatError("--contrast-margin", f"expected a finite number, got {args.contrast_margin}")
+        options["contrast_margin"] = args.contrast_margin
     if args.cohort is not None:  # else each retriever's default
         options["cohort"] = args.cohort
     if args.cohort_scope is not None:
@@ -229,17 +242,18 @@ def run(args) -> int:
                    "warp_weight": warp, "encoder_steps": args.encoder_steps, "early_stopping": args.early_stopping,
                    "velocity": retriever.velocity, "features": retriever.features_, "dim_weights": None if retriever.dim_weights_ is None
                    else [round(w, 4) for w in retriever.dim_weights_.tolist()],
-                   "contrast": contrast, "cohort": retriever.cohort,
+                   "contrast": contrast, "contrast_margin": retriever.contrast_margin, "cohort": retriever.cohort,
                    "cohort_scope": retriever.cohort_scope, "sessions": list(sessions), "minutes_searched": minutes,
                    "kept_fraction": kept, "detections": len(detections), "out": str(args.out)}
         with atomic_path(args.summary) as tmp:
             tmp.write_text(json.dumps(summary, indent=1) + "\n")
     per_session = " per session" if retriever.cohort_scope == "session" else ""
+    margin = f" (margin {retriever.contrast_margin:g})" if contrast and retriever.contrast_margin else ""
     print(f"{args.gesture}: {len(detections)} detections in {len(sessions)} sessions ({minutes:.1f} min searched); "
           f"threshold {threshold:.4g} ({retriever.threshold_source}); sigma {retriever.sigma_:.3g}; "
           f"warp weight {warp:g}; {'kinematic features; ' if retriever.features_ == 'kinematic' else ''}"
           f"{'consistency-weighted dimensions; ' if retriever.dim_weights_ is not None else ''}"
-          f"contrast {'on' if contrast else 'off'}; "
+          f"contrast {'on' if contrast else 'off'}{margin}; "
           f"{f'cohort of {retriever.cohort} windows{per_session}; ' if retriever.cohort else ''}"
           f"{f'learned encoder ({args.encoder_steps} steps{_stopped(retriever)}); ' if args.encoder_steps else ''}"
           f"{100 * kept:.1f}% of frames kept; {time.perf_counter() - t0:.1f} s{ranks}; wrote {args.out}")
