@@ -355,7 +355,7 @@ def test_contrast_margin_rejects_segments_the_target_wins_by_less(fitted, corpus
     assert 0 < strict.sum() < plain.sum()
     assert torch.equal(sc.eligible(False), plain | sc.eligible(False))  # no contrast: the margin plays no part
     assert len(r.candidates("synth_002", contrast=True)) <= len(r.candidates("synth_002", contrast=False))
-    r.contrast_margin = -math.inf  # every segment the prefilter passes
+    r.contrast_margin = -10.0  # below -1 (tau is in [0, 1], no cohort here): every segment the prefilter passes
     assert torch.equal(r.score_session("synth_002").eligible(True), r.score_session("synth_002").eligible(False))
     with pytest.raises(ValueError, match="contrast_margin must be a finite number"):
         GestureRetriever.default(contrast_margin=math.nan)

@@ -38,7 +38,6 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from ._runtime import torch_threads
 from .errors import FormatError
@@ -1007,8 +1006,8 @@ class GestureRetriever(nn.Module):
                         sets: Sequence[tuple[torch.Tensor, torch.Tensor, bool]]) -> list[torch.Tensor]:
         """One DTAK call against the frames of every reference set ``(frames (E, Ly, D), lengths
         (E,), mean)``, then each set's ``(S, L)`` median (or ``mean``) over its own columns."""
-        frames = torch.cat([F.pad(f, (0, 0, 0, max(g.shape[1] for g, _, _ in sets) - f.shape[1])) for f, _, _ in sets])
-        tau = self.aligner_(stream, starts, lengths, frames, torch.cat([n for _, n, _ in sets]))  # the user's threads
+        frames, frame_lengths = _pad([f[:n] for padded, ns, _ in sets for f, n in zip(padded, ns.tolist())])
+        tau = self.aligner_(stream, starts, lengths, frames, frame_lengths)  # on the user's threads
         with torch_threads(1):
             parts = tau.double().split([len(n) for _, n, _ in sets], -1)
             return [part.mean(-1) if mean else _median(part, -1) for part, (_, _, mean) in zip(parts, sets)]
