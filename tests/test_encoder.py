@@ -24,6 +24,7 @@ from torchgesture.models.encoder import (
     negative_windows,
     train_encoder,
 )
+from torchgesture.soft_dtak import soft_cdist_dtak
 
 STEPS = 40
 
@@ -210,6 +211,30 @@ def test_training_is_reproducible(toy, trained):
     again = train_encoder(examples, lengths, [stream], steps=STEPS, dim=8, hidden=16, seed=0, progress=False)
     for (k, a), b in zip(trained[0].state_dict().items(), again.state_dict().values()):
         assert torch.equal(a, b), k
+
+
+def test_training_warp_weight_is_the_soft_dtak_it_trains_through(toy, trained):
+    examples, lengths, stream = toy
+    encoder, module = trained
+    data = ContrastiveBatches(examples, lengths, [stream], steps=1, seed=4)
+    batch = data[0]
+    flat = EncoderTraining(encoder, [stream], warp_weight=0.0)
+    pos, neg = flat.scores(batch)
+    with torch.no_grad():
+        zp = encoder(batch["pos"], batch["pos_len"])
+        want = _loo_mean(soft_cdist_dtak(zp, zp, module.sigma, module.gamma, batch["pos_len"], batch["pos_len"],
+                                         warp_weight=0.0))
+    assert torch.allclose(pos.detach(), want, atol=1e-6)
+    # warping steps earn nothing at weight 0, so every score is below Zhou's weights'
+    pos1, neg1 = module.scores(batch)
+    assert (pos < pos1).all() and (neg < neg1).all()
+    with pytest.raises(ValueError, match="warp_weight"):
+        EncoderTraining(encoder, [stream], warp_weight=-1.0)
+    # and train_encoder passes it on: another objective, other weights from the same seed
+    flat_encoder = train_encoder(examples, lengths, [stream], steps=5, dim=8, hidden=16, seed=0, progress=False,
+                                 warp_weight=0.0)
+    same_seed = train_encoder(examples, lengths, [stream], steps=5, dim=8, hidden=16, seed=0, progress=False)
+    assert not torch.equal(flat_encoder.skip.weight, same_seed.skip.weight)
 
 
 def test_fixed_negatives_are_seeded_distinct_and_drawable(toy):
@@ -403,6 +428,44 @@ def test_learned_aligner_trains_at_fit(nod_corpus):
     assert r.retrieve(threshold=-1.0)
 
 
+def test_learned_aligner_train_warp_weight(nod_corpus):
+    """train_warp_weight is the warp weight of the soft DTAK the encoders train through; the
+    search still scores with the aligner's warp_weight."""
+    corpus, examples = nod_corpus
+    r = learned_retriever(steps=4, dim_weights=None, cohort=0, encoder_options={"train_warp_weight": 0.0})
+    assert r.aligner.train_warp_weight == 0.0 and "train_warp_weight=0" in repr(r.aligner)
+    assert "train_warp_weight" not in repr(learned_retriever(steps=4).aligner)  # default: Zhou's weights
+    r.fit(corpus, examples, "nod", "head")
+    streams, windows = negative_windows(r)
+    for part, seed in zip(r.aligner_.parts[1:], (0, 1)):
+        assert part.warp_weight == r.aligner.warp_weight == 0.0
+        ref = train_encoder(r.example_frames_, r.example_lengths_, streams, windows=windows, steps=4, seed=seed,
+                            progress=False, warp_weight=0.0)
+        assert all(torch.equal(x, y) for x, y in zip(part.encoder.state_dict().values(), ref.state_dict().values()))
+
+
+def test_learned_aligner_search_sigma(nod_corpus):
+    """search_sigma: the encoders train at encoder_sigma and search at another width, fixed or by
+    the retriever's rule on each encoder's encoded examples."""
+    corpus, examples = nod_corpus
+    fits = {s: learned_retriever(steps=4, dim_weights=None, cohort=0, encoder_options={"search_sigma": s})
+            .fit(corpus, examples, "nod", "head") for s in (None, 0.35, "median")}
+    base = fits[None].aligner_.parts[1:]
+    assert [p.sigma for p in base] == [0.5, 0.5] and "search_sigma" not in repr(fits[None].aligner)
+    assert [p.sigma for p in fits[0.35].aligner_.parts[1:]] == [0.35, 0.35]
+    r = fits["median"]
+    assert "search_sigma='median'" in repr(r.aligner)
+    for part, ref in zip(r.aligner_.parts[1:], base):
+        # the same training (search_sigma changes the search only) ...
+        assert all(torch.equal(x, y) for x, y in zip(part.encoder.state_dict().values(), ref.encoder.state_dict().values()))
+        # ... and the width of the median rule on the encoded examples, as the raw kernel's
+        encoded = part.encode(r.example_frames_.float(), r.example_lengths_)
+        assert part.sigma == adaptive_sigma(encoded, r.example_lengths_, rule="median", factor=r.sigma_factor) != 0.5
+    # a wider kernel scores every segment higher
+    a, b = fits[0.35].score_session("s1"), fits[None].score_session("s1")
+    assert (a.score[a.passed] < b.score[b.passed]).all()
+
+
 def test_learned_aligner_early_stopping(nod_corpus):
     """early_stopping: encoder k trains without example (seed + k) mod E, as train_encoder's
     hold_out, and records its checks; two examples are too few to hold one out."""
@@ -492,6 +555,9 @@ def test_aligner_ensemble_checks():
                                            ({"raw_weight": 1.0}, r"raw_weight must be in \[0, 1\)"),
                                            ({"encoder_sigma": -1.0}, "encoder_sigma must be a positive number"),
                                            ({"warp_weight": 2.0}, "warp_weight"),
+                                           ({"train_warp_weight": 1.5}, "warp_weight"),
+                                           ({"search_sigma": "widest"}, "search_sigma must be None"),
+                                           ({"search_sigma": 0.0}, "search_sigma must be None"),
                                            ({"early_stopping": 1}, "early_stopping must be True or False"),
                                            ({"hold_out": 0}, "pass early_stopping=True instead")])
 def test_learned_aligner_bad_config(kwargs, match):

@@ -37,6 +37,29 @@ def test_bounded_by_dtak_and_converges(gamma):
     assert torch.allclose(soft[2], hard[2], atol=1e-14) and torch.allclose(soft[:, 1], hard[:, 1], atol=1e-14)
 
 
+@pytest.mark.parametrize("warp", [0.0, 0.25, 0.5])
+@pytest.mark.parametrize("gamma", [0.1, 1e-3, 1e-6])
+def test_warp_weight_bounded_by_dtak_of_the_same_weight(warp, gamma):
+    x, y, xl, yl = _batch(11)
+    hard = cdist_dtak(x, y, 0.8, xl, yl, backend="torch", warp_weight=warp)
+    soft = soft_cdist_dtak(x, y, 0.8, gamma, xl, yl, warp_weight=warp)
+    gap = soft - hard
+    bound = gamma * math.log(3) * (xl[:, None] + yl[None, :] - 2) / (xl[:, None] + yl[None, :])
+    assert (gap >= -1e-12).all() and (gap <= bound + 1e-12).all()
+    # a lower warp weight scores every pair lower than Zhou's weights do (the pairs here have warping steps)
+    assert (soft[xl != 1][:, yl != 1] < soft_cdist_dtak(x, y, 0.8, gamma, xl, yl)[xl != 1][:, yl != 1]).all()
+
+
+def test_warp_weight_zero_counts_only_matched_pairs():
+    x, _, _, _ = _batch(12)
+    a = x[0]
+    # a time-stretched copy: each of a's frames matched once (2 K = 2 each), the repeats unpaid
+    s = soft_dtak(a, a.repeat_interleave(2, 0), 1.0, 1e-6, warp_weight=0.0)
+    assert abs(float(s) - 2 * 9 / 27) < 1e-5
+    k = torch.ones(1, 2, 3, dtype=torch.float64)
+    assert abs(float(soft_dtak_from_kernel(k, 1e-6, warp_weight=0.5)) - (2 * 2 + 0.5) / 5) < 1e-5
+
+
 def test_gap_shrinks_with_gamma():
     x, y, xl, yl = _batch(1)
     hard = cdist_dtak(x, y, 0.5, xl, yl, backend="torch")
@@ -55,19 +78,20 @@ def test_pair_matches_dtak_and_is_symmetric():
     assert 1.0 <= float(s) < 1.0 + 1e-4 * math.log(3)
 
 
-def test_batch_consistency_and_padding_ignored():
+@pytest.mark.parametrize("warp", [1.0, 0.0])
+def test_batch_consistency_and_padding_ignored(warp):
     x, y, xl, yl = _batch(3)
-    out = soft_cdist_dtak(x, y, 0.7, 0.2, xl, yl)
+    out = soft_cdist_dtak(x, y, 0.7, 0.2, xl, yl, warp_weight=warp)
     for i in range(len(x)):
         for j in range(len(y)):
-            one = soft_dtak(x[i, : xl[i]], y[j, : yl[j]], 0.7, 0.2)
+            one = soft_dtak(x[i, : xl[i]], y[j, : yl[j]], 0.7, 0.2, warp_weight=warp)
             assert torch.allclose(out[i, j], one, atol=1e-12)
     # NaN / inf padding reaches neither the values nor the gradients
     xp = x.clone()
     for i, n in enumerate(xl.tolist()):
         xp[i, n:] = math.nan
     xp.requires_grad_()
-    out2 = soft_cdist_dtak(xp, y, 0.7, 0.2, xl, yl)
+    out2 = soft_cdist_dtak(xp, y, 0.7, 0.2, xl, yl, warp_weight=warp)
     assert torch.allclose(out2, out, atol=1e-12)
     out2.sum().backward()
     assert torch.isfinite(xp.grad).all()
@@ -109,6 +133,17 @@ def test_gradcheck_kernel_and_soft_alignment():
     assert torch.allclose(eye.grad[0], 2 * torch.eye(4, dtype=torch.float64) / 8, atol=1e-6)
 
 
+@pytest.mark.parametrize("warp", [0.0, 0.5])
+def test_gradcheck_with_warp_weight(warp):
+    g = torch.Generator().manual_seed(13)
+    k = torch.rand(3, 4, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    xl, yl = torch.tensor([4, 3, 2]), torch.tensor([5, 2, 4])
+    assert torch.autograd.gradcheck(lambda t: soft_dtak_from_kernel(t, 0.2, xl, yl, warp), (k,))
+    x = torch.randn(2, 4, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(3, 3, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: soft_cdist_dtak(a, b, 0.9, 0.3, warp_weight=warp), (x, y))
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_gradient_finite_for_small_gamma(dtype):
     x, y, xl, yl = _batch(7, dtype)
@@ -130,7 +165,10 @@ def test_module_and_learnable_sigma():
     x, y, xl, yl = _batch(9)
     m = SoftDTAK(0.5, 0.1)
     assert torch.allclose(m(x, y, xl, yl), soft_cdist_dtak(x, y, 0.5, 0.1, xl, yl))
-    assert list(m.parameters()) == [] and "gamma=0.1" in repr(m)
+    assert list(m.parameters()) == [] and "gamma=0.1" in repr(m) and "warp_weight" not in repr(m)
+    m = SoftDTAK(0.5, 0.1, warp_weight=0.0)
+    assert torch.equal(m(x, y, xl, yl), soft_cdist_dtak(x, y, 0.5, 0.1, xl, yl, warp_weight=0.0))
+    assert "warp_weight=0" in repr(m)
     m = SoftDTAK(0.5, 0.1, learn_sigma=True)
     assert abs(float(m.sigma.detach()) - 0.5) < 1e-6 and "learn_sigma=True" in repr(m)
     m(x, y, xl, yl).sum().backward()
@@ -157,6 +195,9 @@ def test_empty_batches():
     (lambda x, y: soft_dtak_from_kernel(x[0], 0.1), "kernel"),
     (lambda x, y: soft_dtak_from_kernel(x.long(), 0.1), "kernel"),
     (lambda x, y: SoftDTAK(1.0, -0.1), "gamma"),
+    (lambda x, y: soft_cdist_dtak(x, y, 1.0, 0.1, warp_weight=1.5), "warp_weight"),
+    (lambda x, y: soft_dtak_from_kernel(x, 0.1, warp_weight=-0.1), "warp_weight"),
+    (lambda x, y: SoftDTAK(1.0, 0.1, warp_weight=2.0), "warp_weight"),
 ])
 def test_errors(call, match):
     x, y, _, _ = _batch()

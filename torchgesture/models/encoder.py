@@ -39,7 +39,7 @@ from torch.nn import functional as F
 from ..dtak import _check_warp, adaptive_sigma, cdist_dtak, multiscale_dtak
 from ..errors import FormatError
 from ..io.checkpoint import load_checkpoint, save_checkpoint
-from ..retrieval import _median, examples_threshold, loo_scores, pairwise_dtak
+from ..retrieval import SIGMA_RULES, _median, examples_threshold, loo_scores, pairwise_dtak
 from ..soft_dtak import soft_cdist_dtak
 from .._runtime import torch_threads
 
@@ -345,6 +345,7 @@ class EncoderTraining(_Base):
         encoder: the :class:`FrameEncoder` being trained.
         streams: the streams the batches' negative windows index (see :class:`ContrastiveBatches`).
         sigma, gamma: the soft-DTAK kernel width (on the embeddings) and soft-max temperature.
+        warp_weight: the soft DTAK's weight on warping steps (1: Zhou's; 0: as the retriever scores).
         temperature: InfoNCE temperature on the scores (which lie in about [0, 1]).
         lr, weight_decay: AdamW settings.
 
@@ -352,18 +353,21 @@ class EncoderTraining(_Base):
     """
 
     def __init__(self, encoder: FrameEncoder, streams: Sequence[torch.Tensor], sigma: float = DEFAULT_SIGMA,
-                 gamma: float = 0.05, temperature: float = 0.05, lr: float = 3e-3, weight_decay: float = 1e-4):
+                 gamma: float = 0.05, temperature: float = 0.05, lr: float = 3e-3, weight_decay: float = 1e-4,
+                 warp_weight: float = 1.0):
         super().__init__()
         self.encoder = encoder
         self.streams = [s.detach().float() for s in streams]
         self.sigma, self.gamma, self.temperature = sigma, gamma, temperature
+        self.warp_weight = _check_warp(warp_weight)
         self.lr, self.weight_decay = lr, weight_decay
         self.history: list[tuple[float, float, float]] = []
 
     def scores(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """``(E,)`` positive (leave-one-out) and ``(N,)`` negative scores of a batch."""
         zp = self.encoder(batch["pos"], batch["pos_len"])
-        pos = _loo_mean(soft_cdist_dtak(zp, zp, self.sigma, self.gamma, batch["pos_len"], batch["pos_len"]))
+        w = self.warp_weight
+        pos = _loo_mean(soft_cdist_dtak(zp, zp, self.sigma, self.gamma, batch["pos_len"], batch["pos_len"], w))
         negs, lens = [], []
         for k in batch["neg_stream"].unique().tolist():
             sel = batch["neg_stream"] == k
@@ -373,10 +377,10 @@ class EncoderTraining(_Base):
             lens.append(batch["neg_len"][sel])
         lens = torch.cat(lens)
         zn = nn.utils.rnn.pad_sequence([z for z in negs], batch_first=True)[:, : int(lens.max())]
-        neg = soft_cdist_dtak(zn, zp, self.sigma, self.gamma, lens, batch["pos_len"]).mean(1)
+        neg = soft_cdist_dtak(zn, zp, self.sigma, self.gamma, lens, batch["pos_len"], w).mean(1)
         if "hard" in batch:
             zh = self.encoder(batch["hard"], batch["hard_len"])
-            hard = soft_cdist_dtak(zh, zp, self.sigma, self.gamma, batch["hard_len"], batch["pos_len"]).mean(1)
+            hard = soft_cdist_dtak(zh, zp, self.sigma, self.gamma, batch["hard_len"], batch["pos_len"], w).mean(1)
             neg = torch.cat([neg, hard])
         return pos, neg
 
@@ -482,7 +486,7 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
                   windows: Sequence[torch.Tensor] | None = None, hard_negatives: Sequence[torch.Tensor] = (),
                   dim: int = 12, hidden: int = 64, kernel_size: int = 5, layers: int = 2, steps: int = 300,
                   n_negatives: int = 32, n_hard: int = 16, crop: float = 0.1, scale: float = 0.0,
-                  noise: float = 0.0, sigma: float = DEFAULT_SIGMA,
+                  noise: float = 0.0, sigma: float = DEFAULT_SIGMA, warp_weight: float = 1.0,
                   gamma: float = 0.05, temperature: float = 0.05, lr: float = 3e-3, weight_decay: float = 1e-4,
                   seed: int = 0, hold_out: int | None = None, check_every: int = 10, n_check_windows: int = 128,
                   progress: bool = True, accelerator: str = "cpu", num_threads: int | None = 1,
@@ -505,7 +509,7 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
             sessions).
         windows, hard_negatives, n_negatives, n_hard, crop, scale, noise: see :class:`ContrastiveBatches`.
         dim, hidden, kernel_size, layers: see :class:`FrameEncoder`.
-        sigma, gamma, temperature, lr, weight_decay: see :class:`EncoderTraining`.
+        sigma, warp_weight, gamma, temperature, lr, weight_decay: see :class:`EncoderTraining`.
         hold_out: index of the example kept out of training for early stopping; None: every
             example trains and the last step's weights are returned.
         check_every, n_check_windows: how often the held-out check runs, and on how many
@@ -546,7 +550,7 @@ def train_encoder(examples: torch.Tensor, example_lengths: torch.Tensor | None, 
             negatives = [(data.streams[k], start[stream == k], length[stream == k]) for k in stream.unique().tolist()]
             check = HeldOutCheck(held, examples, lengths, negatives, sigma=sigma, every=check_every)
         module = EncoderTraining(encoder, data.streams, sigma=sigma, gamma=gamma, temperature=temperature, lr=lr,
-                                 weight_decay=weight_decay)
+                                 weight_decay=weight_decay, warp_weight=warp_weight)
         trainer = L.Trainer(max_steps=steps, max_epochs=1, accelerator=accelerator, devices=1, logger=False,
                             enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=progress,
                             num_sanity_val_steps=0, callbacks=[check] if check else None)
@@ -747,8 +751,15 @@ class LearnedAligner(nn.Module):
             unweighted examples); the unweighted kernel keeps the dimensions the weights shrink,
             and the pair measured better than the weighted kernel alone
             (``docs/learned-retrieval.md``). ``False``: the weighted raw DTAK alone.
-        encoder_sigma: the kernel width on the unit-sphere embeddings.
+        encoder_sigma: the kernel width on the unit-sphere embeddings (training and, by default,
+            search).
+        search_sigma: the kernel width on the embeddings at search, if not ``encoder_sigma``: a
+            number, or the name of an :func:`~torchgesture.dtak.adaptive_sigma` rule applied to
+            each encoder's encoded examples (times the retriever's ``sigma_factor``), as the raw
+            kernel's σ is taken from the raw examples.
         warp_weight: DTAK's warping-step weight (the retriever's default, 0).
+        train_warp_weight: the warping-step weight of the soft DTAK the encoders train through
+            (:class:`EncoderTraining`; 1: Zhou's weights).
         seed: the first training seed (same seeds, same encoders).
         backend: the DTAK backend.
         early_stopping: encoder k (seed ``s = seed + k``) trains without example ``s mod E`` and
@@ -767,7 +778,8 @@ class LearnedAligner(nn.Module):
     def __init__(self, steps: int = DEFAULT_STEPS, n_encoders: int = 2, raw_weight: float = 0.5, sigma: float = 1.0,
                  encoder_sigma: float = DEFAULT_SIGMA, warp_weight: float = 0.0, seed: int = 0,
                  backend: str = "auto", weights: torch.Tensor | None = None, keep_unweighted: bool = True,
-                 early_stopping: bool = False, **train_options):
+                 early_stopping: bool = False, train_warp_weight: float = 1.0,
+                 search_sigma: float | str | None = None, **train_options):
         super().__init__()
         for name, value in (("steps", steps), ("n_encoders", n_encoders)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -787,6 +799,13 @@ class LearnedAligner(nn.Module):
             raise ValueError("hold_out is chosen per encoder; pass early_stopping=True instead")
         self.early_stopping = early_stopping
         self.warp_weight = _check_warp(warp_weight)
+        self.train_warp_weight = _check_warp(train_warp_weight)
+        number = isinstance(search_sigma, (int, float)) and not isinstance(search_sigma, bool)
+        if not (search_sigma is None or search_sigma in SIGMA_RULES
+                or (number and math.isfinite(search_sigma) and search_sigma > 0)):
+            raise ValueError(f"search_sigma must be None, a positive number or one of {', '.join(SIGMA_RULES)}, "
+                             f"got {search_sigma!r}")
+        self.search_sigma = search_sigma
         self.train_options = train_options
 
     def fit_retriever(self, retriever, progress: bool = False) -> nn.Module:
@@ -812,9 +831,11 @@ class LearnedAligner(nn.Module):
             hold_out = seed % n_examples if self.early_stopping else None
             encoder, module = train_encoder(examples, retriever.example_lengths_, streams,
                                             windows=windows, hard_negatives=hard, steps=self.steps,
-                                            sigma=self.encoder_sigma, seed=seed, hold_out=hold_out, progress=progress,
-                                            return_module=True, **self.train_options)
-            encoded.append(EncodedAligner(encoder, self.encoder_sigma, self.backend, self.warp_weight, scale))
+                                            sigma=self.encoder_sigma, warp_weight=self.train_warp_weight, seed=seed,
+                                            hold_out=hold_out, progress=progress, return_module=True,
+                                            **self.train_options)
+            sigma = self._search_sigma(encoder, scale, retriever)
+            encoded.append(EncodedAligner(encoder, sigma, self.backend, self.warp_weight, scale))
             encoded[-1].history = module.history
             if self.early_stopping:
                 encoded[-1].checks, encoded[-1].best_step = module.checks, module.best_step
@@ -825,6 +846,17 @@ class LearnedAligner(nn.Module):
             raw.insert(0, MultiScaleDTAK(self._unweighted_sigma(retriever), self.backend, self.warp_weight))
         weights = [self.raw_weight / len(raw)] * len(raw) + [(1 - self.raw_weight) / len(encoded)] * len(encoded)
         return AlignerEnsemble(raw + encoded, weights)
+
+    def _search_sigma(self, encoder: FrameEncoder, scale: torch.Tensor | None, retriever) -> float:
+        """The kernel width an encoder searches with (``search_sigma``; its rule on the encoded examples)."""
+        if self.search_sigma is None:
+            return self.encoder_sigma
+        if not isinstance(self.search_sigma, str):
+            return float(self.search_sigma)
+        lengths = retriever.example_lengths_
+        encoded = EncodedAligner(encoder, self.encoder_sigma, input_scale=scale).encode(
+            retriever.example_frames_.float(), lengths)
+        return adaptive_sigma(encoded, lengths, rule=self.search_sigma, factor=retriever.sigma_factor)
 
     def _unweighted_sigma(self, retriever) -> float:
         """The unweighted raw kernel's σ: the retriever's rule on the unweighted examples (the
@@ -839,6 +871,8 @@ class LearnedAligner(nn.Module):
         return (f"steps={self.steps}, n_encoders={self.n_encoders}, raw_weight={self.raw_weight:g}, "
                 f"encoder_sigma={self.encoder_sigma:g}, warp_weight={self.warp_weight:g}, seed={self.seed}"
                 + ("" if self.keep_unweighted else ", keep_unweighted=False")
+                + ("" if self.train_warp_weight == 1.0 else f", train_warp_weight={self.train_warp_weight:g}")
+                + ("" if self.search_sigma is None else f", search_sigma={self.search_sigma!r}")
                 + (", early_stopping=True" if self.early_stopping else ""))
 
 
