@@ -346,14 +346,14 @@ def test_contrast_margin_rejects_segments_the_target_wins_by_less(fitted, corpus
     r = copy.deepcopy(fitted["shake"])
     sc = r.score_session("synth_002", contrast=True)
     assert sc.contrast_margin == 0.0
-    plain = sc.eligible(True)
+    plain, no_contrast = sc.eligible(True), sc.eligible(False)
     lead = sc.score - sc.contrast["nod"]  # how far the target is ahead where both are scored
     r.contrast_margin = 0.05
     sc = r.score_session("synth_002", contrast=True)  # the cached scores take the retriever's margin
     strict = sc.eligible(True)
     assert sc.contrast_margin == 0.05 and torch.equal(strict, plain & ~(lead < 0.05))
     assert 0 < strict.sum() < plain.sum()
-    assert torch.equal(sc.eligible(False), plain | sc.eligible(False))  # no contrast: the margin plays no part
+    assert torch.equal(sc.eligible(False), no_contrast)  # no contrast: the margin plays no part
     assert len(r.candidates("synth_002", contrast=True)) <= len(r.candidates("synth_002", contrast=False))
     r.contrast_margin = -10.0  # below -1 (tau is in [0, 1], no cohort here): every segment the prefilter passes
     assert torch.equal(r.score_session("synth_002").eligible(True), r.score_session("synth_002").eligible(False))
