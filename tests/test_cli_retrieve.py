@@ -147,15 +147,34 @@ def test_contrast_margin(corpus, tmp_path, capsys):
 @pytest.mark.parametrize("extra, message", [
     (["--gesture", "wave"], "no examples labelled 'wave' (labels present: nod, regress, shake, so_what, to_fro)"),
     (["--sessions", "synth_009"], "--sessions names unknown session(s) synth_009"),
-    (["--sigma", "wide"], "expected a positive number or one of median"),
-    (["--detrend", "-1"], "expected a positive number of seconds"),
-    (["--contrast-margin", "nan"], "--contrast-margin: expected a finite number, got nan"),
 ])
 def test_bad_input_exits_2(corpus, tmp_path, capsys, extra, message):
     args = ["retrieve", str(corpus), "--examples", str(corpus / "examples.csv"), "--gesture", "shake",
             "--region", "head", "--out", str(tmp_path / "x.csv"), "--quiet", *extra]
     assert main(args) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--sigma", "wide"], "argument --sigma: expected a positive number or one of median, zhou, mean, nn, got 'wide'"),
+    (["--sigma", "-0.1"], "argument --sigma: expected a positive number or one of median"),
+    (["--threshold", "nan"], "argument --threshold: expected a finite number, got 'nan'"),
+    (["--detrend", "-1"], "argument --detrend: expected a positive number, got '-1'"),
+    (["--contrast-margin", "inf"], "argument --contrast-margin: expected a finite number, got 'inf'"),
+    (["--contrast-margin", "x"], "argument --contrast-margin: expected a number, got 'x'"),
+    (["--devices", "0"], "argument --devices: expected a positive integer, got '0'"),
+    (["--num-nodes", "-2"], "argument --num-nodes: expected a positive integer, got '-2'"),
+])
+def test_bad_numbers_stop_the_parse(tmp_path, capsys, extra, message):
+    """Numeric options are checked as the arguments are parsed (status 2), before any file is read:
+    the corpus and the examples named here do not exist."""
+    args = ["retrieve", str(tmp_path / "nowhere"), "--examples", str(tmp_path / "none.csv"), "--gesture", "shake",
+            "--region", "head", "--out", str(tmp_path / "x.csv"), "--quiet", *extra]
+    with pytest.raises(SystemExit) as stop:
+        main(args)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_example_outside_the_corpus(corpus, tmp_path, capsys):

@@ -216,10 +216,6 @@ def test_bad_input(corpus, tmp_path, capsys):
         retrieve_sharded(r, tune=c / "truth.csv", tune_sessions=["synth_003", "elsewhere"])
     with pytest.raises(RuntimeError, match="not fitted"):
         retrieve_sharded(GestureRetriever.default(), devices=2)
-    for extra, message in ((["--devices", "0"], "--devices: expected a positive integer, got 0"),
-                           (["--num-nodes", "-2"], "--num-nodes: expected a positive integer, got -2")):
-        assert cli(c, tmp_path / "x.csv", *extra) == 2
-        assert message in capsys.readouterr().err
     args = ["retrieve", str(c), "--examples", str(c / "examples.csv"), "--gesture", "nod", "--region", "head",
             "--sessions", "synth_000", "--devices", "2", "--out", str(tmp_path / "x.csv"), "--quiet"]
     assert main(args) == 2

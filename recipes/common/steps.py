@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from torchgesture.cli._args import unit  # noqa: E402 - after the path above; argparse only, light
+from torchgesture.cli._args import sigma, unit  # noqa: E402 - after the path above; argparse only, light
 
 
 def write_text(path: Path, text: str) -> Path:
@@ -78,17 +78,6 @@ def sessions_in(corpus: Path, split: str) -> list[str]:
 # retrieval (stages 1-3)
 
 
-def _sigma(text: str):
-    """A kernel width (number) or the name of an adaptive rule, checked as ``torchgesture retrieve --sigma``."""
-    from torchgesture.cli.retrieve import _sigma as retrieve_sigma
-    from torchgesture.errors import FormatError
-
-    try:
-        return retrieve_sigma(text)
-    except FormatError as err:
-        raise argparse.ArgumentTypeError(err.message) from None
-
-
 def _detrend(text: str):
     return None if text in ("", "none", "null") else float(text)
 
@@ -104,7 +93,7 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scales", type=int, default=30)
     p.add_argument("--nu", type=float, default=0.05)
     p.add_argument("--target-accuracy", type=float, default=0.85)
-    p.add_argument("--sigma", type=_sigma, default="median", help="a width, or a rule: median, zhou, mean, nn")
+    p.add_argument("--sigma", type=sigma, default="median", help="a width, or a rule: median, zhou, mean, nn")
     p.add_argument("--contrast", choices=("true", "false"), default="false")
     p.add_argument("--warp-weight", type=unit, default=0.0, help="DTAK weight of the warping steps, 0..1")
     p.add_argument("--detrend", type=_detrend, default=None, help="seconds of moving average removed first")

@@ -1,17 +1,22 @@
 """argparse value types shared by the subcommands: a bad value names what was expected.
 
->>> positive("2.5"), count("0"), positive_int("3"), non_negative("0")
-(2.5, 0, 3, 0.0)
+Every numeric option of the subcommands takes one of these types, so a bad value stops the
+command while its arguments are parsed (exit status 2, argparse's ``argument --flag: ...``),
+before any file is read.
+
+>>> positive("2.5"), count("0"), positive_int("3"), non_negative("0"), finite("-0.5")
+(2.5, 0, 3, 0.0, -0.5)
 """
 from __future__ import annotations
 
 import argparse
 import math
 
-__all__ = ["positive", "non_negative", "positive_int", "count", "level", "fraction", "unit"]
+__all__ = ["sigma", "finite", "positive", "non_negative", "positive_int", "count", "level", "fraction", "unit"]
 
 
-def _number(text: str) -> float:
+def finite(text: str) -> float:
+    """A finite number (no nan or inf)."""
     try:
         value = float(text)
     except ValueError:
@@ -30,7 +35,7 @@ def _integer(text: str) -> int:
 
 def positive(text: str) -> float:
     """A finite number > 0."""
-    value = _number(text)
+    value = finite(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
@@ -38,7 +43,7 @@ def positive(text: str) -> float:
 
 def non_negative(text: str) -> float:
     """A finite number >= 0."""
-    value = _number(text)
+    value = finite(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
     return value
@@ -94,3 +99,20 @@ def fraction(text: str) -> float:
     if value >= 1:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
     return value
+
+
+def sigma(text: str) -> float | str:
+    """A DTAK kernel width: a finite number > 0, or the name of a rule that derives it from the examples.
+
+    >>> sigma("0.1"), sigma("median")
+    (0.1, 'median')
+    """
+    from ..retrieval import SIGMA_RULES
+
+    if text in SIGMA_RULES:
+        return text
+    try:
+        return positive(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"expected a positive number or one of {', '.join(SIGMA_RULES)}, got {text!r}") from None

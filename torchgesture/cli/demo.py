@@ -14,6 +14,8 @@ import json
 import time
 from pathlib import Path
 
+from ._args import positive, positive_int
+
 NAME = "demo"
 HELP = "run the end-to-end job on the synthetic corpus (make-corpus → retrieve → DBN → render → report)"
 
@@ -31,9 +33,9 @@ DBN_STRUCTURE = {"head": ("--exclusive", 6, "--mean-prior", "inf"),
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", default="results/demo", help="output directory (default results/demo)")
-    parser.add_argument("--minutes", type=float, default=8.0, help="length of the synthetic corpus (default 8)")
+    parser.add_argument("--minutes", type=positive, default=8.0, help="length of the synthetic corpus (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="corpus seed (default 0)")
-    parser.add_argument("--dbn-iter", type=int, default=30, help="EM iterations of each DBN (default 30)")
+    parser.add_argument("--dbn-iter", type=positive_int, default=30, help="EM iterations of each DBN (default 30)")
     parser.add_argument("--no-render", action="store_true", help="skip the preview video (no GL needed)")
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._args import count, positive_int, unit
+from ._args import count, positive_int, sigma, unit
 
 NAME = "few-examples"
 HELP = "retrieval P/R/F against the number of examples (random subsets of the examples)"
@@ -54,7 +54,7 @@ def add_arguments(parser) -> None:
                         help="numbers of examples (default: 1,2,4,... and all of them)")
     parser.add_argument("--draws", type=positive_int, default=5, help="random subsets per size (default 5)")
     parser.add_argument("--seed", type=count, default=0, help="seed of the draws (default 0)")
-    parser.add_argument("--sigma", default=None, metavar="SIGMA|RULE",
+    parser.add_argument("--sigma", type=sigma, default=None, metavar="SIGMA|RULE",
                         help="DTAK kernel width or rule, as for `torchgesture retrieve` (default: median)")
     parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
                         help="DTAK weight of the warping steps, as for `torchgesture retrieve` (default 0)")
@@ -72,8 +72,7 @@ def run(args) -> int:
     from ..errors import FormatError, TorchGestureError
     from ..few_examples import few_example_study, plot_few_examples
     from ..io import Corpus
-    from ..retrieval import GestureRetriever
-    from .retrieve import _sigma
+    from ..retrieval import DEFAULT_SIGMA_RULE, GestureRetriever
 
     corpus = Corpus(args.corpus, profile=args.profile)
     if len(corpus) == 0:
@@ -85,7 +84,7 @@ def run(args) -> int:
     options = {} if args.contrast is None else {"contrast": args.contrast}
     if args.warp_weight is not None:
         options["warp_weight"] = args.warp_weight
-    factory = functools.partial(GestureRetriever.default, sigma=_sigma(args.sigma), **options)
+    factory = functools.partial(GestureRetriever.default, sigma=DEFAULT_SIGMA_RULE if args.sigma is None else args.sigma, **options)
     try:
         study = few_example_study(corpus, args.examples, labels, args.region, sizes=args.sizes, draws=args.draws,
                                   tune=args.tune, search=search, truth=args.truth, seed=args.seed,

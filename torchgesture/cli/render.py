@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 
+from ._args import positive
+
 NAME = "render"
 HELP = "render motion files to a preview MP4 (with speech and captions) or a PNG contact sheet"
 
@@ -43,7 +45,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--labels", help="detections CSV (session,start,end,label[,score], seconds) shown as captions")
     parser.add_argument("--size", type=_pair, default=None,
                         help="size of each rendering, WIDTHxHEIGHT (default 640x480 for video, 320x240 for a sheet)")
-    parser.add_argument("--fps", type=float, default=None, help="output frame rate (motions are resampled; default: the motion's)")
+    parser.add_argument("--fps", type=positive, default=None, help="output frame rate (motions are resampled; default: the motion's)")
     parser.add_argument("--grid", type=_pair, default=(4, 3), help="contact sheet COLUMNSxROWS (default 4x3)")
     parser.add_argument("--titles", help="comma-separated panel titles (default: the file names)")
     parser.add_argument("--no-caption", action="store_true", help="no caption strip in the video")
@@ -65,8 +67,6 @@ def run(args) -> int:
     kind = out.suffix.lower()
     if kind not in (".mp4", ".png"):
         raise TorchGestureError(f"--out must end in .mp4 (video) or .png (contact sheet), got {out.name!r}")
-    if args.fps is not None and not args.fps > 0:
-        raise TorchGestureError(f"--fps must be positive, got {args.fps}")
 
     from render.video import contact_sheet, render_video
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._args import count, positive_int, unit
+from ._args import count, finite, positive, positive_int, sigma, unit
 
 NAME = "retrieve"
 #: --strategy values (torchgesture.distributed_retrieval.STRATEGIES, without importing Lightning here)
@@ -41,12 +41,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--region", required=True, choices=("head", "hands"), help="body region of the gesture")
     parser.add_argument("--tune", metavar="ANNOTATIONS.csv",
                         help="fully annotated sessions for the threshold cross-validation")
-    parser.add_argument("--threshold", type=float, help="fixed decision threshold (overrides --tune)")
+    parser.add_argument("--threshold", type=finite, help="fixed decision threshold (overrides --tune)")
     parser.add_argument("--sessions", metavar="NAME,...", help="sessions to search (default: every session)")
     parser.add_argument("--out", required=True, metavar="DETECTIONS.csv", help="output CSV")
     parser.add_argument("--elan", metavar="DIR", help="also write DIR/NAME.eaf per session")
     parser.add_argument("--anvil", metavar="DIR", help="also write DIR/NAME.anvil per session")
-    parser.add_argument("--sigma", default=None, metavar="SIGMA|RULE",
+    parser.add_argument("--sigma", type=sigma, default=None, metavar="SIGMA|RULE",
                         help="DTAK kernel width on z-normalised angles (the paper: 0.1), or a rule computing it "
                              "from the examples: median (default), zhou, mean, nn")
     parser.add_argument("--warp-weight", type=unit, default=None, metavar="W",
@@ -87,11 +87,11 @@ def add_arguments(parser) -> None:
                         help="where the cohort windows come from: corpus (one set drawn from every stream) or session "
                              "(each session's own set, from its own stream: every session's scores are normalised "
                              "against its own background). Default corpus (docs/retrieval.md)")
-    parser.add_argument("--detrend", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--detrend", type=positive, default=None, metavar="SECONDS",
                         help="subtract a moving average of this many seconds from the angles first")
     parser.add_argument("--contrast", action=argparse.BooleanOptionalAction, default=None,
                         help="reject segments closer to another gesture's examples (default: on; --no-contrast turns it off)")
-    parser.add_argument("--contrast-margin", type=float, default=None, metavar="X",
+    parser.add_argument("--contrast-margin", type=finite, default=None, metavar="X",
                         help="with contrast, also reject a segment whose median DTAK against the target's examples "
                              "exceeds another gesture's by less than X (default 0: the highest similarity wins)")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
@@ -100,9 +100,9 @@ def add_arguments(parser) -> None:
                              "contrast, sessions, minutes searched, frames kept, detections")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     shard = parser.add_argument_group("sharded retrieval (Lightning; see docs/models.md)")
-    shard.add_argument("--devices", type=int, default=1, metavar="N",
+    shard.add_argument("--devices", type=positive_int, default=1, metavar="N",
                        help="processes (CPU) or GPUs per node to score the sessions on (default 1: this process)")
-    shard.add_argument("--num-nodes", type=int, default=1, metavar="N", help="nodes (default 1)")
+    shard.add_argument("--num-nodes", type=positive_int, default=1, metavar="N", help="nodes (default 1)")
     shard.add_argument("--accelerator", default="cpu", choices=("cpu", "gpu", "auto"),
                        help="where each rank scores: cpu (numba DTAK, default) or gpu (torch DTAK; with one "
                             "device too)")
@@ -110,24 +110,6 @@ def add_arguments(parser) -> None:
                        help="how the ranks start: ddp_spawn (from this process), ddp (re-runs this command per "
                             "rank; joins torchrun/SLURM ranks); auto (default): ddp under torchrun/SLURM/LSF, "
                             "else ddp_spawn")
-
-
-def _sigma(text: str | None):
-    """``--sigma``: a positive number or a rule name."""
-    from ..errors import FormatError
-    from ..retrieval import DEFAULT_SIGMA_RULE, SIGMA_RULES
-
-    if text is None:
-        return DEFAULT_SIGMA_RULE
-    if text in SIGMA_RULES:
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        value = None
-    if value is None or not value > 0:
-        raise FormatError("--sigma", f"expected a positive number or one of {', '.join(SIGMA_RULES)}, got {text!r}")
-    return value
 
 
 def _stopped(retriever) -> str:
@@ -138,7 +120,6 @@ def _stopped(retriever) -> str:
 
 def run(args) -> int:
     import json
-    import math
     import time
 
     from tqdm import tqdm
@@ -148,12 +129,9 @@ def run(args) -> int:
     from ..io import Corpus
     from ..io._atomic import atomic_path
     from ..io.annotations import read_csv
-    from ..retrieval import GestureRetriever, apply_threshold
+    from ..retrieval import DEFAULT_SIGMA_RULE, GestureRetriever, apply_threshold
 
     t0 = time.perf_counter()
-    for flag, value in (("--devices", args.devices), ("--num-nodes", args.num_nodes)):
-        if value < 1:
-            raise FormatError(flag, f"expected a positive integer, got {value}")
     world = args.devices * args.num_nodes
     corpus = Corpus(args.corpus, profile=args.profile)
     if len(corpus) == 0:
@@ -175,23 +153,20 @@ def run(args) -> int:
     if args.contrast is not None:
         options["contrast"] = args.contrast
     if args.contrast_margin is not None:
-        if not math.isfinite(args.contrast_margin):
-            raise FormatError("--contrast-margin", f"expected a finite number, got {args.contrast_margin}")
         options["contrast_margin"] = args.contrast_margin
     if args.cohort is not None:  # else each retriever's default
         options["cohort"] = args.cohort
     if args.cohort_scope is not None:
         options["cohort_scope"] = args.cohort_scope
-    if args.detrend is not None and not args.detrend > 0:
-        raise FormatError("--detrend", f"expected a positive number of seconds, got {args.detrend}")
     if args.early_stopping and args.encoder_steps is None:
         raise FormatError("--early-stopping", "it stops the encoders' training: give --encoder-steps N too")
+    sigma = DEFAULT_SIGMA_RULE if args.sigma is None else args.sigma
     if args.encoder_steps is None:
-        retriever = GestureRetriever.default(sigma=_sigma(args.sigma), **options)
+        retriever = GestureRetriever.default(sigma=sigma, **options)
     else:
         from ..models.encoder import learned_retriever
 
-        retriever = learned_retriever(args.encoder_steps, sigma=_sigma(args.sigma),
+        retriever = learned_retriever(args.encoder_steps, sigma=sigma,
                                       encoder_options={"early_stopping": True} if args.early_stopping else None,
                                       **options)
     retriever.fit(corpus, args.examples, args.gesture, args.region, progress=not args.quiet)

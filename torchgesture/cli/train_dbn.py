@@ -13,7 +13,7 @@ example:
 from __future__ import annotations
 
 
-from ._args import non_negative, positive_int
+from ._args import non_negative, positive, positive_int
 
 
 NAME = "train-dbn"
@@ -32,7 +32,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--states", type=positive_int, default=16, help="hidden states in all, shared and exclusive (default 16, as the paper)")
     parser.add_argument("--covariance", choices=("full", "diag"), default="full", help="emission covariances (default full)")
     parser.add_argument("--max-iter", type=positive_int, default=100, help="EM iterations at most (default 100)")
-    parser.add_argument("--tol", type=float, default=1e-4,
+    parser.add_argument("--tol", type=non_negative, default=1e-4,
                         help="stop when the log-likelihood per frame improves by less (default 1e-4)")
     parser.add_argument("--reg-covar", type=non_negative, default=1e-6, help="covariance ridge (default 1e-6)")
     parser.add_argument("--seed", type=int, default=0, help="k-means initialisation seed (default 0)")
@@ -48,7 +48,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--deltas", action="store_true",
                         help="model the motion with its velocities and synthesize smooth trajectories from them "
                              "(MLPG) instead of holding each state's mean (docs/dbn.md)")
-    parser.add_argument("--fps", type=float, default=None,
+    parser.add_argument("--fps", type=positive, default=None,
                         help="frame rate of the model (default: the first session's; others are resampled)")
     parser.add_argument("--no-znorm", action="store_true", help="train on raw degrees instead of z-scores")
     parser.add_argument("--profile", default=None, help="BVH skeleton profile (default: detect from joint names)")
