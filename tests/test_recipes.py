@@ -157,6 +157,22 @@ def test_run_sh_options(tmp_path):
     assert bad.returncode != 0 and "needs stage 4" in bad.stderr
 
 
+@pytest.mark.parametrize("extra, message", [
+    (["--sigma", "wide"], "argument --sigma: expected a positive number or one of median"),
+    (["--detrend", "-1"], "argument --detrend: expected a positive number, got '-1'"),
+])
+def test_stage_code_checks_numbers_as_retrieve_does(capsys, extra, message):
+    steps = _load(RECIPES / "common" / "steps.py", "recipe_steps")
+    parser = steps.argparse.ArgumentParser()
+    steps.add_retrieval_arguments(parser)
+    base = ["corpus", "--region", "head", "--examples", "e.csv", "--gesture", "nod"]
+    args = parser.parse_args(base + ["--sigma", "0.2", "--detrend", "none"])
+    assert (args.sigma, args.detrend) == (0.2, None)
+    with pytest.raises(SystemExit):
+        parser.parse_args(base + extra)
+    assert message in capsys.readouterr().err
+
+
 def test_bandai_clip_choice():
     from torchgesture.datasets.bandai import Clip
 

@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from torchgesture.cli._args import sigma, unit  # noqa: E402 - after the path above; argparse only, light
+from torchgesture.cli._args import positive, sigma, unit  # noqa: E402 - after the path above; argparse only, light
 
 
 def write_text(path: Path, text: str) -> Path:
@@ -79,7 +79,7 @@ def sessions_in(corpus: Path, split: str) -> list[str]:
 
 
 def _detrend(text: str):
-    return None if text in ("", "none", "null") else float(text)
+    return None if text in ("", "none", "null") else positive(text)
 
 
 def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
