@@ -72,7 +72,7 @@ def run(args) -> int:
     from ..errors import FormatError, TorchGestureError
     from ..few_examples import few_example_study, plot_few_examples
     from ..io import Corpus
-    from ..retrieval import DEFAULT_SIGMA_RULE, GestureRetriever
+    from ..retrieval import GestureRetriever
 
     corpus = Corpus(args.corpus, profile=args.profile)
     if len(corpus) == 0:
@@ -84,7 +84,9 @@ def run(args) -> int:
     options = {} if args.contrast is None else {"contrast": args.contrast}
     if args.warp_weight is not None:
         options["warp_weight"] = args.warp_weight
-    factory = functools.partial(GestureRetriever.default, sigma=DEFAULT_SIGMA_RULE if args.sigma is None else args.sigma, **options)
+    if args.sigma is not None:
+        options["sigma"] = args.sigma
+    factory = functools.partial(GestureRetriever.default, **options)
     try:
         study = few_example_study(corpus, args.examples, labels, args.region, sizes=args.sizes, draws=args.draws,
                                   tune=args.tune, search=search, truth=args.truth, seed=args.seed,

@@ -129,7 +129,7 @@ def run(args) -> int:
     from ..io import Corpus
     from ..io._atomic import atomic_path
     from ..io.annotations import read_csv
-    from ..retrieval import DEFAULT_SIGMA_RULE, GestureRetriever, apply_threshold
+    from ..retrieval import GestureRetriever, apply_threshold
 
     t0 = time.perf_counter()
     world = args.devices * args.num_nodes
@@ -144,6 +144,8 @@ def run(args) -> int:
             raise FormatError(corpus.root, f"--sessions names unknown session(s) {', '.join(missing)} "
                               f"(sessions: {', '.join(corpus.names[:10])}{', ...' if len(corpus) > 10 else ''})")
     options = {"threshold": args.threshold, "detrend_s": args.detrend, "velocity": args.velocity}
+    if args.sigma is not None:  # else the retrievers' rule
+        options["sigma"] = args.sigma
     if args.features is not None:  # else each retriever's default
         options["features"] = args.features
     if args.dim_weights is not None:  # else each retriever's default
@@ -160,13 +162,12 @@ def run(args) -> int:
         options["cohort_scope"] = args.cohort_scope
     if args.early_stopping and args.encoder_steps is None:
         raise FormatError("--early-stopping", "it stops the encoders' training: give --encoder-steps N too")
-    sigma = DEFAULT_SIGMA_RULE if args.sigma is None else args.sigma
     if args.encoder_steps is None:
-        retriever = GestureRetriever.default(sigma=sigma, **options)
+        retriever = GestureRetriever.default(**options)
     else:
         from ..models.encoder import learned_retriever
 
-        retriever = learned_retriever(args.encoder_steps, sigma=sigma,
+        retriever = learned_retriever(args.encoder_steps,
                                       encoder_options={"early_stopping": True} if args.early_stopping else None,
                                       **options)
     retriever.fit(corpus, args.examples, args.gesture, args.region, progress=not args.quiet)
