@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 import pytest
 
@@ -35,8 +36,7 @@ def test_accepted(kind, text, value):
     ("sigma", "nan", "expected a positive number or one of median"),
 ])
 def test_rejected(kind, text, message):
-    with pytest.raises(argparse.ArgumentTypeError, match=message.replace("(", r"\(").replace(")", r"\)")
-                       .replace("[", r"\[")):
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(message)):
         getattr(_args, kind)(text)
 
 
