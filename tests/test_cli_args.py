@@ -12,7 +12,7 @@ from torchgesture.cli.__main__ import main
 
 @pytest.mark.parametrize("kind, text, value", [
     ("finite", "-0.5", -0.5), ("finite", "1e3", 1000.0), ("positive", "0.1", 0.1), ("non_negative", "0", 0.0),
-    ("positive_int", "3", 3), ("count", "0", 0), ("level", "0.05", 0.05), ("unit", "1", 1.0), ("fraction", "0", 0.0),
+    ("positive_int", "3", 3), ("count", "0", 0), ("level", "0.05", 0.05), ("share", "1", 1.0), ("unit", "1", 1.0), ("fraction", "0", 0.0),
     ("sigma", "0.1", 0.1), ("sigma", "zhou", "zhou"),
 ])
 def test_accepted(kind, text, value):
@@ -30,6 +30,8 @@ def test_accepted(kind, text, value):
     ("positive_int", "1.5", "expected an integer, got '1.5'"),
     ("count", "-1", "expected a non-negative integer, got '-1'"),
     ("level", "1", "expected a level in (0, 1), got '1'"),
+    ("share", "0", "expected a positive number, got '0'"),
+    ("share", "1.5", "expected a number in (0, 1], got '1.5'"),
     ("unit", "1.01", "expected a number in [0, 1], got '1.01'"),
     ("fraction", "1", "expected a number in [0, 1), got '1'"),
     ("sigma", "wide", "expected a positive number or one of median, zhou, mean, nn, got 'wide'"),

@@ -157,20 +157,49 @@ def test_run_sh_options(tmp_path):
     assert bad.returncode != 0 and "needs stage 4" in bad.stderr
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--sigma", "wide"], "argument --sigma: expected a positive number or one of median"),
-    (["--detrend", "-1"], "argument --detrend: expected a positive number, got '-1'"),
+_RETRIEVAL = ["corpus", "--region", "head", "--examples", "e.csv", "--gesture", "nod"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["reduce", *_RETRIEVAL, "--out", "o", "--sigma", "wide"],
+     "argument --sigma: expected a positive number or one of median"),
+    (["reduce", *_RETRIEVAL, "--out", "o", "--detrend", "-1"], "argument --detrend: expected a positive number, got '-1'"),
+    (["prefilter", *_RETRIEVAL, "--out", "o", "--nu", "0"], "argument --nu: expected a positive number, got '0'"),
+    (["prefilter", *_RETRIEVAL, "--out", "o", "--target-accuracy", "1.2"],
+     "argument --target-accuracy: expected a number in [0, 1], got '1.2'"),
+    (["reduce", *_RETRIEVAL, "--out", "o", "--codes", "0"], "argument --codes: expected a positive integer, got '0'"),
+    (["reduce", *_RETRIEVAL, "--out", "o", "--max-gap", "-1"],
+     "argument --max-gap: expected a non-negative integer, got '-1'"),
+    (["tune", *_RETRIEVAL, "--out", "o", "--truth", "t.csv", "--folds", "0"],
+     "argument --folds: expected a positive integer, got '0'"),
+    (["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--encoders", "0"],
+     "argument --encoders: expected a positive integer, got '0'"),
+    (["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--raw-weight", "1"],
+     "argument --raw-weight: expected a number in [0, 1), got '1'"),
+    (["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--gamma", "nan"],
+     "argument --gamma: expected a finite number, got 'nan'"),
+    (["clips", "corpus", "--detections", "d.csv", "--out", "o", "--pad", "-0.5"],
+     "argument --pad: expected a non-negative number, got '-0.5'"),
+    (["synth-inputs", "corpus", "--session", "s", "--out", "o", "--seconds", "-1"],
+     "argument --seconds: expected a non-negative number, got '-1'"),
 ])
-def test_stage_code_checks_numbers_as_retrieve_does(capsys, extra, message):
+def test_stage_code_checks_numbers_as_it_parses(capsys, argv, message):
+    """A bad value in a recipe's configuration stops the step while it parses, as retrieve does."""
     steps = _load(RECIPES / "common" / "steps.py", "recipe_steps")
-    parser = steps.argparse.ArgumentParser()
-    steps.add_retrieval_arguments(parser)
-    base = ["corpus", "--region", "head", "--examples", "e.csv", "--gesture", "nod"]
-    args = parser.parse_args(base + ["--sigma", "0.2", "--detrend", "none"])
-    assert (args.sigma, args.detrend) == (0.2, None)
-    with pytest.raises(SystemExit):
-        parser.parse_args(base + extra)
+    with pytest.raises(SystemExit) as stop:
+        steps.main(argv)
+    assert stop.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_stage_code_parses_good_values():
+    steps = _load(RECIPES / "common" / "steps.py", "recipe_steps")
+    parser = steps.build_parser()
+    args = parser.parse_args(["reduce", *_RETRIEVAL, "--out", "o", "--sigma", "0.2", "--detrend", "none", "--nu", "1",
+                              "--max-gap", "0"])
+    assert (args.sigma, args.detrend, args.nu, args.max_gap) == (0.2, None, 1.0, 0)
+    args = parser.parse_args(["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--raw-weight", "0"])
+    assert (args.encoders, args.raw_weight, args.steps) == (2, 0.0, 60)
 
 
 def test_bandai_clip_choice():

@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from torchgesture.cli._args import positive, sigma, unit  # noqa: E402 - after the path above; argparse only, light
+from torchgesture.cli._args import count, fraction, non_negative, positive, positive_int, share, sigma, unit  # noqa: E402 - after the path above; argparse only, light
 
 
 def write_text(path: Path, text: str) -> Path:
@@ -87,12 +87,12 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--region", required=True, choices=("head", "hands"))
     p.add_argument("--examples", type=Path, required=True)
     p.add_argument("--gesture", required=True, nargs="+")
-    p.add_argument("--codes", type=int, default=32, help="LBG-VQ codewords")
-    p.add_argument("--max-gap", type=int, default=5, help="longest run of one codeword kept as one frame")
-    p.add_argument("--start-step", type=int, default=5)
-    p.add_argument("--scales", type=int, default=30)
-    p.add_argument("--nu", type=float, default=0.05)
-    p.add_argument("--target-accuracy", type=float, default=0.85)
+    p.add_argument("--codes", type=positive_int, default=32, help="LBG-VQ codewords")
+    p.add_argument("--max-gap", type=count, default=5, help="longest run of one codeword kept as one frame")
+    p.add_argument("--start-step", type=positive_int, default=5)
+    p.add_argument("--scales", type=positive_int, default=30)
+    p.add_argument("--nu", type=share, default=0.05)
+    p.add_argument("--target-accuracy", type=unit, default=0.85)
     p.add_argument("--sigma", type=sigma, default="median", help="a width, or a rule: median, zhou, mean, nn")
     p.add_argument("--contrast", choices=("true", "false"), default="false")
     p.add_argument("--warp-weight", type=unit, default=0.0, help="DTAK weight of the warping steps, 0..1")
@@ -103,7 +103,7 @@ def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
                    help="what the retriever compares: the region's Euler angles or their kinematic features")
     p.add_argument("--dim-weights", choices=("none", "consistency"), default="none",
                    help="weigh the DTAK kernel's dimensions by their consistency in the examples")
-    p.add_argument("--cohort", type=int, default=0,
+    p.add_argument("--cohort", type=count, default=0,
                    help="random windows of the streams for cohort normalisation (0: off)")
 
 
@@ -590,7 +590,9 @@ def step_results(args) -> None:
     print(f"{args.out}: results of {exp}")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The steps' parser: every numeric option takes a type of ``torchgesture.cli._args``, so a bad
+    value in a recipe's configuration stops the step while it parses, before it reads anything."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="step", required=True)
 
@@ -601,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
         if name == "tune":
             p.add_argument("--truth", type=Path, required=True)
             p.add_argument("--policy", default="cv", help="cv | examples | a number")
-            p.add_argument("--folds", type=int, default=3)
+            p.add_argument("--folds", type=positive_int, default=3)
         p.set_defaults(run=run)
 
     p = sub.add_parser("evaluate")
@@ -615,7 +617,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("synth-inputs")
     p.add_argument("corpus", type=Path)
     p.add_argument("--session", required=True)
-    p.add_argument("--seconds", type=float, default=0.0, help="0 = the whole session")
+    p.add_argument("--seconds", type=non_negative, default=0.0, help="0 = the whole session")
     p.add_argument("--out", type=Path, required=True, help="directory")
     p.set_defaults(run=step_synth_inputs)
 
@@ -629,15 +631,15 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("learned-retrieval")
     add_retrieval_arguments(p)
     p.add_argument("--truth", type=Path, required=True)
-    p.add_argument("--folds", type=int, default=3)
-    p.add_argument("--steps", type=int, default=60, help="encoder training steps")
-    p.add_argument("--dim", type=int, default=12, help="embedding dimension")
-    p.add_argument("--encoder-sigma", type=float, default=0.5, help="kernel width on the embeddings")
-    p.add_argument("--gamma", type=float, default=0.05, help="soft-DTAK smoothing")
-    p.add_argument("--temperature", type=float, default=0.05, help="InfoNCE temperature")
+    p.add_argument("--folds", type=positive_int, default=3)
+    p.add_argument("--steps", type=positive_int, default=60, help="encoder training steps")
+    p.add_argument("--dim", type=positive_int, default=12, help="embedding dimension")
+    p.add_argument("--encoder-sigma", type=positive, default=0.5, help="kernel width on the embeddings")
+    p.add_argument("--gamma", type=positive, default=0.05, help="soft-DTAK smoothing")
+    p.add_argument("--temperature", type=positive, default=0.05, help="InfoNCE temperature")
     p.add_argument("--seed", type=int, default=0, help="the first encoder's training seed (then +1, ...)")
-    p.add_argument("--encoders", type=int, default=2, help="encoders trained and averaged")
-    p.add_argument("--raw-weight", type=float, default=0.5, help="the raw-angle DTAK's share of the score")
+    p.add_argument("--encoders", type=positive_int, default=2, help="encoders trained and averaged")
+    p.add_argument("--raw-weight", type=fraction, default=0.5, help="the raw-angle DTAK's share of the score")
     p.add_argument("--encoder-contrast", choices=("true", "false"), default="false",
                    help="contrast in the learned retriever's decision")
     p.add_argument("--out", type=Path, required=True,
@@ -647,8 +649,8 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("clips")
     p.add_argument("corpus", type=Path)
     p.add_argument("--detections", type=Path, nargs="+", required=True)
-    p.add_argument("--count", type=int, default=3)
-    p.add_argument("--pad", type=float, default=0.5)
+    p.add_argument("--count", type=positive_int, default=3)
+    p.add_argument("--pad", type=non_negative, default=0.5)
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run=step_clips)
 
@@ -663,8 +665,11 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("corpus-id")
     p.add_argument("corpus", type=Path)
     p.set_defaults(run=step_corpus_id)
+    return parser
 
-    args = parser.parse_args(argv)
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         args.run(args)
     except Exception as err:

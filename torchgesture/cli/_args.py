@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["sigma", "finite", "positive", "non_negative", "positive_int", "count", "level", "fraction", "unit"]
+__all__ = ["sigma", "finite", "positive", "non_negative", "positive_int", "count", "level", "share", "fraction", "unit"]
 
 
 def finite(text: str) -> float:
@@ -74,6 +74,18 @@ def level(text: str) -> float:
     value = positive(text)
     if value >= 1:
         raise argparse.ArgumentTypeError(f"expected a level in (0, 1), got {text!r}")
+    return value
+
+
+def share(text: str) -> float:
+    """A number in (0, 1], e.g. the one-class SVM's nu.
+
+    >>> share("1")
+    1.0
+    """
+    value = positive(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
     return value
 
 
