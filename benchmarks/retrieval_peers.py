@@ -12,9 +12,9 @@ with the paper's overlap rule (:func:`~torchgesture.evaluate.precision_recall_f`
   gesture's examples is dropped, suppression); ``tg no contrast``: the same with ``contrast=False``;
   ``tg learned``: :func:`~torchgesture.models.encoder.learned_retriever` (``retrieve
   --encoder-steps``: DTAK on the raw angles, without and with consistency weights, and on the
-  embeddings of two frame encoders trained at ``fit`` from the examples against unlabelled windows
-  of the streams); ``tg learned seed 2`` / ``seed 4``: the same with the encoders trained from
-  other seeds (:data:`TRAINING_SEEDS`), to show how much of its margin is one draw;
+  embeddings of frame encoders trained at ``fit`` from the examples against unlabelled windows
+  of the streams); ``tg learned seed K``: the same with the encoders trained from other seeds
+  (:data:`TRAINING_SEEDS`), to show how much of its margin is one draw;
 - ``MASS`` (STUMPY): on the corpus-z-normalised, unreduced stream at its own frame rate, each
   example ``(m_e, D)`` at its own length; ``stumpy.mass`` gives the z-normalised Euclidean distance
   profile of each dimension, combined as ``sqrt(mean_d d_d² / m_e)`` (the all-dimensions profile,
@@ -53,6 +53,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import inspect
 import json
 import os
 import pickle
@@ -94,9 +95,11 @@ PEERS = ("MASS", "sDTW")
 #: ``tg learned`` reads the hands' kinematic features, so the peers read them too.
 PEER_FEATURES = ("kinematic",)
 ABLATION = ("tg no contrast", "MASS-seg", "DTW-seg")
-#: the learned retriever again with other training seeds (``learned_retriever(seed=k)`` trains its
-#: encoders from seeds k and k + 1; the default is 0): how much of its margin is one draw's luck
-TRAINING_SEEDS = {"tg learned seed 2": {"seed": 2}, "tg learned seed 4": {"seed": 4}}
+#: the learned retriever again with other training seeds: how much of its margin is one draw's luck
+#: (``learned_retriever(seed=k)`` trains its n encoders from the seeds k … k + n − 1 and the default
+#: is 0, so the draws n and 2n share no encoder with it or with each other)
+_N_ENCODERS = inspect.signature(learned_retriever).parameters["n_encoders"].default
+TRAINING_SEEDS = {f"tg learned seed {k * _N_ENCODERS}": {"seed": k * _N_ENCODERS} for k in (1, 2)}
 #: exclusion zone of the peers' suppression, as a fraction of the median example length
 EXCLUSION = 0.5
 #: retriever variants tried to widen the margin (issue step 3), tg's other options at their defaults
@@ -742,6 +745,14 @@ _LEARNED_CONTRAST = ("without contrast" if not _LEARNED.contrast else "with cont
                      else f"with contrast (margin {_LEARNED.contrast_margin:g})")
 _LEARNED_COHORT = "" if _LEARNED.cohort_weight == 1 else f"{_LEARNED.cohort_weight:g} × "
 _LEARNED_COHORT_FROM = "of the segment's own session" if _LEARNED.cohort_scope == "session" else "of the streams"
+_LEARNED_ENCODERS = {1: "one", 2: "two", 3: "three", 4: "four"}.get(_N_ENCODERS, str(_N_ENCODERS))
+_ENCODER_SEEDS = {1: "k", 2: "k and k + 1"}.get(_N_ENCODERS, f"k … k + {_N_ENCODERS - 1}")
+_RAW_WEIGHT = _LEARNED.aligner.raw_weight
+_LEARNED_RAW_SHARE = f"{_RAW_WEIGHT / 2:g} each"
+_LEARNED_ENCODER_SHARE = f"{(1 - _RAW_WEIGHT) / _N_ENCODERS:g} each"
+_OTHER_DRAWS = (", ".join(f"**{m.removeprefix('tg learned ') if i else m}**" for i, m in enumerate(TRAINING_SEEDS))
+                + ": the same with "
+                + " and ".join(f"`learned_retriever(seed={o['seed']})`" for o in TRAINING_SEEDS.values()))
 PROTOCOL = f"""\
 Every method turns each session into scored candidate spans (seconds of the original stream;
 torchgesture's never overlap, the peers' starts/ends are at least the exclusion zone apart). The decision threshold is fitted by the same 3-fold cross-validation on the
@@ -758,16 +769,16 @@ fold thresholds) and F is measured on the held-out search sessions with the pape
 - **tg learned**: `torchgesture.models.encoder.learned_retriever()` (`retrieve --encoder-steps
   60`): the same pipeline {_LEARNED_CONTRAST}, on the hands' [kinematic
   features](data-formats-motion.md#kinematic-features) (elbow and wrist positions and hand backs,
-  18-D; the head's angles), scoring a segment by the mean of four DTAK (warp
-  weight 0): on the raw features, on the raw features with the examples' consistency weights per
-  dimension (each σ by the median rule on its frames), and on the embeddings (σ = 0.5) of two
-  small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
+  18-D; the head's angles), scoring a segment by a weighted mean of DTAK (warp
+  weight 0): {_LEARNED_RAW_SHARE} on the raw features, without and with the examples' consistency weights per
+  dimension (each σ by the median rule on its frames), and {_LEARNED_ENCODER_SHARE} on the embeddings (σ = 0.5) of
+  {_LEARNED_ENCODERS} small temporal convolutions trained at `fit` for 60 steps (InfoNCE through soft DTAK) on the
   weighted frames of the target's examples against prefilter-passing windows of the unlabelled
   tune and search streams away from the examples, with the other gestures' examples as hard
-  negatives; minus {_LEARNED_COHORT}the mean of the same four DTAK against {_LEARNED.cohort} random windows {_LEARNED_COHORT_FROM}
+  negatives; minus {_LEARNED_COHORT}the same mean against {_LEARNED.cohort} random windows {_LEARNED_COHORT_FROM}
   away from the examples ([cohort normalisation](retrieval.md#cohort-normalisation)); no
   annotation of the streams is used ([learned retrieval](learned-retrieval.md)).
-  **tg learned seed 2**, **seed 4**: the same with `learned_retriever(seed=2)` and `seed=4` (its
+  {_OTHER_DRAWS} (its
   encoders trained from other random initial weights; [training
   seeds](#training-seeds-of-the-learned-retriever)).
 - **MASS** (STUMPY `stumpy.mass`): the corpus-z-normalised, *unreduced* stream at its own frame
@@ -854,7 +865,7 @@ def _reading(results: dict) -> str:
   step penalises that, and so does a warp weight below 1 (docs/dtak.md). Given torchgesture's own
   segments and prefilter, DTW scores {mean['DTW-seg']:.3f} (tg no contrast {mean['tg no contrast']:.3f}).
 - **Learned frame spaces** (`tg learned`, `retrieve --encoder-steps 60`: the mean of DTAK on the raw
-  kinematic features, unweighted and weighted, and on the embeddings of two frame encoders trained from the
+  kinematic features, unweighted and weighted, and on the embeddings of {_LEARNED_ENCODERS} frame encoders trained from the
   examples, minus {_LEARNED_COHORT}the same mean against {_LEARNED.cohort} random windows {_LEARNED_COHORT_FROM}, contrast {'on' if _LEARNED.contrast else 'off'}) score
   {mean['tg learned']:.3f} on Bandai-Namco (tune CV F {tune['tg learned']:.3f}) and {smean['tg learned']:.3f} on the synthetic corpus
   (tune CV F {stune['tg learned']:.3f}); bye / byebye / guide {f('bye', 'tg learned')} / {f('byebye', 'tg learned')} / {f('guide', 'tg learned')}.
@@ -950,8 +961,8 @@ def _training_seeds_text(results: dict, seeds: dict[int, list[dict]] | None) -> 
         if key != "bandai" and all(m in r["prf"] for r in rows for m in methods))
     return f"""## Training seeds of the learned retriever
 
-`tg learned` trains two frame encoders from random initial weights (`learned_retriever(seed=k)`
-uses the seeds k and k + 1; the default is 0). The same protocol with the encoders of other
+`tg learned` trains {_LEARNED_ENCODERS} frame encoders from random initial weights (`learned_retriever(seed=k)`
+uses the seeds {_ENCODER_SEEDS}; the default is 0, and the other draws share no encoder with it). The same protocol with the encoders of other
 training seeds shows how much of its margin over the best peer is the luck of one draw; the
 retriever's settings were chosen on the corpora of seeds 1–5 with the default draw, and no seed
 is chosen from this table.

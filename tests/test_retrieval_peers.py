@@ -105,16 +105,19 @@ def test_verdict_needs_the_learned_margin_over_its_training_seeds_too(rp):
     """With rows of other training seeds, tg learned meets the goal only if the mean over the draws
     does; the page's training-seed section gives the per-draw margins."""
     base = {"tg": 0.6, "tg no contrast": 0.6, "MASS": 0.5, "sDTW": 0.55}
-    draws = {"tg learned": 0.70, "tg learned seed 2": 0.58, "tg learned seed 4": 0.66}  # +0.15, +0.03, +0.11
+    assert rp._N_ENCODERS == rp.learned_retriever().aligner.n_encoders
+    first, second = rp.TRAINING_SEEDS  # the draws that share no encoder with the default's
+    draws = {"tg learned": 0.70, first: 0.58, second: 0.66}  # +0.15, +0.03, +0.11
     seeds = {0: _rows({**base, **draws}), 1: _rows({**base, **draws})}
     met, words = rp.verdict(seeds[0], seeds)
     assert not met and "tg learned +0.150 (≥ +0.1 on 2 of 2 seeds)" in words
     assert "+0.030 and +0.110, so +0.097 over the 3 draws" in words
-    assert "`learned_retriever(seed=2)` and `learned_retriever(seed=4)`" in words
+    n = rp._N_ENCODERS
+    assert f"`learned_retriever(seed={n})` and `learned_retriever(seed={2 * n})`" in words
     text = rp._training_seeds_text({}, seeds)
     assert "| 1 | +0.150 | +0.030 | +0.110 | +0.097 |" in text and "| **mean** | **+0.150** |" in text
     assert "| a | 0.70 | 0.58 | 0.66 | 0.55 |" in text
-    seeds = {k: _rows({**base, **draws, "tg learned seed 2": 0.70}) for k in (0, 1)}
+    seeds = {k: _rows({**base, **draws, first: 0.70}) for k in (0, 1)}
     assert rp.verdict(seeds[0], seeds)[0]  # +0.15, +0.15, +0.11
     # older saved runs without those rows: the verdict as before, no section
     seeds = {k: _rows({**base, "tg learned": 0.70}) for k in (0, 1)}
