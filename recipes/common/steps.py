@@ -82,6 +82,13 @@ def _detrend(text: str):
     return None if text in ("", "none", "null") else positive(text)
 
 
+def _folds(text: str) -> int:
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 folds, got {text!r}")
+    return value
+
+
 def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("corpus", type=Path)
     p.add_argument("--region", required=True, choices=("head", "hands"))
@@ -603,7 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "tune":
             p.add_argument("--truth", type=Path, required=True)
             p.add_argument("--policy", default="cv", help="cv | examples | a number")
-            p.add_argument("--folds", type=positive_int, default=3)
+            p.add_argument("--folds", type=_folds, default=3)
         p.set_defaults(run=run)
 
     p = sub.add_parser("evaluate")
@@ -631,7 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("learned-retrieval")
     add_retrieval_arguments(p)
     p.add_argument("--truth", type=Path, required=True)
-    p.add_argument("--folds", type=positive_int, default=3)
+    p.add_argument("--folds", type=_folds, default=3)
     p.add_argument("--steps", type=positive_int, default=60, help="encoder training steps")
     p.add_argument("--dim", type=positive_int, default=12, help="embedding dimension")
     p.add_argument("--encoder-sigma", type=positive, default=0.5, help="kernel width on the embeddings")
