@@ -172,6 +172,8 @@ _RETRIEVAL = ["corpus", "--region", "head", "--examples", "e.csv", "--gesture", 
      "argument --max-gap: expected a non-negative integer, got '-1'"),
     (["tune", *_RETRIEVAL, "--out", "o", "--truth", "t.csv", "--folds", "1"],
      "argument --folds: expected at least 2 folds, got '1'"),
+    (["tune", *_RETRIEVAL, "--out", "o", "--truth", "t.csv", "--policy", "best"],
+     "argument --policy: expected cv, examples or a finite number, got 'best'"),
     (["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--encoders", "0"],
      "argument --encoders: expected a positive integer, got '0'"),
     (["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--raw-weight", "1"],
@@ -198,6 +200,8 @@ def test_stage_code_parses_good_values():
     args = parser.parse_args(["reduce", *_RETRIEVAL, "--out", "o", "--sigma", "0.2", "--detrend", "none", "--nu", "1",
                               "--max-gap", "0"])
     assert (args.sigma, args.detrend, args.nu, args.max_gap) == (0.2, None, 1.0, 0)
+    assert [parser.parse_args(["tune", *_RETRIEVAL, "--out", "o", "--truth", "t.csv", "--policy", p]).policy
+            for p in ("cv", "examples", "0.25")] == ["cv", "examples", 0.25]
     args = parser.parse_args(["learned-retrieval", *_RETRIEVAL, "--truth", "t.csv", "--out", "o", "--raw-weight", "0"])
     assert (args.encoders, args.raw_weight, args.steps) == (2, 0.0, 60)
 

@@ -42,7 +42,9 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from torchgesture.cli._args import count, fraction, non_negative, positive, positive_int, share, sigma, unit  # noqa: E402 - after the path above; argparse only, light
+# after the path above; argparse only, light
+from torchgesture.cli._args import (count, finite, fraction, non_negative, positive, positive_int, share,  # noqa: E402
+                                    sigma, unit)
 
 
 def write_text(path: Path, text: str) -> Path:
@@ -87,6 +89,15 @@ def _folds(text: str) -> int:
     if value < 2:
         raise argparse.ArgumentTypeError(f"expected at least 2 folds, got {text!r}")
     return value
+
+
+def _policy(text: str) -> str | float:
+    if text in ("cv", "examples"):
+        return text
+    try:
+        return finite(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected cv, examples or a finite number, got {text!r}") from None
 
 
 def add_retrieval_arguments(p: argparse.ArgumentParser) -> None:
@@ -206,8 +217,8 @@ def step_tune(args) -> None:
 
 def tune_one(args, gesture: str, path: Path) -> None:
     r = fitted(args, gesture)
-    policy = str(args.policy)
-    out = {"gesture": gesture, "policy": policy, "sigma": r.sigma_, "velocity": r.velocity, "features": r.features_,
+    policy = args.policy
+    out = {"gesture": gesture, "policy": str(policy), "sigma": r.sigma_, "velocity": r.velocity, "features": r.features_,
            "dim_weights": None if r.dim_weights_ is None else r.dim_weights_.tolist(),
            "examples_threshold": r.default_threshold_, "loo_scores": r.loo_scores_.tolist()}
     if policy == "cv":
@@ -223,11 +234,7 @@ def tune_one(args, gesture: str, path: Path) -> None:
     elif policy == "examples":
         out.update(threshold=r.default_threshold_, source=r.threshold_source)
     else:
-        try:
-            value = float(policy)
-        except ValueError:
-            raise SystemExit(f"threshold must be 'cv', 'examples' or a number, got {policy!r}") from None
-        out.update(threshold=value, source="given", policy="fixed")
+        out.update(threshold=policy, source="given", policy="fixed")
     if not math.isfinite(out["threshold"]):
         print(f"warning: the tuned threshold of {gesture} is {out['threshold']} (no candidate in the tune "
               "sessions); every detection will be rejected", file=sys.stderr)
@@ -609,7 +616,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--out", type=Path, required=True, help="output file; {gesture} is replaced by the gesture")
         if name == "tune":
             p.add_argument("--truth", type=Path, required=True)
-            p.add_argument("--policy", default="cv", help="cv | examples | a number")
+            p.add_argument("--policy", type=_policy, default="cv", help="cv | examples | a number")
             p.add_argument("--folds", type=_folds, default=3)
         p.set_defaults(run=run)
 
