@@ -65,16 +65,20 @@ def count(text: str) -> int:
     return value
 
 
+def _at_most_one(value: float, text: str, closed: bool, expected: str) -> float:
+    """``value`` if it is below 1 (or equal, when ``closed``), else the error naming ``expected``."""
+    if value > 1 or (value == 1 and not closed):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    return value
+
+
 def level(text: str) -> float:
     """A number in (0, 1), e.g. a significance level.
 
     >>> level("0.05")
     0.05
     """
-    value = positive(text)
-    if value >= 1:
-        raise argparse.ArgumentTypeError(f"expected a level in (0, 1), got {text!r}")
-    return value
+    return _at_most_one(positive(text), text, closed=False, expected="a level in (0, 1)")
 
 
 def share(text: str) -> float:
@@ -83,10 +87,7 @@ def share(text: str) -> float:
     >>> share("1")
     1.0
     """
-    value = positive(text)
-    if value > 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
-    return value
+    return _at_most_one(positive(text), text, closed=True, expected="a number in (0, 1]")
 
 
 def unit(text: str) -> float:
@@ -95,10 +96,7 @@ def unit(text: str) -> float:
     >>> unit("1")
     1.0
     """
-    value = non_negative(text)
-    if value > 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
-    return value
+    return _at_most_one(non_negative(text), text, closed=True, expected="a number in [0, 1]")
 
 
 def fraction(text: str) -> float:
@@ -107,10 +105,7 @@ def fraction(text: str) -> float:
     >>> fraction("0")
     0.0
     """
-    value = non_negative(text)
-    if value >= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
-    return value
+    return _at_most_one(non_negative(text), text, closed=False, expected="a number in [0, 1)")
 
 
 def sigma(text: str) -> float | str:
