@@ -53,7 +53,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
-import inspect
 import json
 import os
 import pickle
@@ -95,10 +94,12 @@ PEERS = ("MASS", "sDTW")
 #: ``tg learned`` reads the hands' kinematic features, so the peers read them too.
 PEER_FEATURES = ("kinematic",)
 ABLATION = ("tg no contrast", "MASS-seg", "DTW-seg")
+#: the learned retriever's defaults, as the draws below and the method descriptions state them
+_LEARNED = learned_retriever()
+_N_ENCODERS = _LEARNED.aligner.n_encoders
 #: the learned retriever again with other training seeds: how much of its margin is one draw's luck
 #: (``learned_retriever(seed=k)`` trains its n encoders from the seeds k … k + n − 1 and the default
 #: is 0, so the draws n and 2n share no encoder with it or with each other)
-_N_ENCODERS = inspect.signature(learned_retriever).parameters["n_encoders"].default
 TRAINING_SEEDS = {f"tg learned seed {k * _N_ENCODERS}": {"seed": k * _N_ENCODERS} for k in (1, 2)}
 #: exclusion zone of the peers' suppression, as a fraction of the median example length
 EXCLUSION = 0.5
@@ -739,8 +740,6 @@ def main(argv=None) -> None:
     write_docs(results, machine, sweep, seeds, date=started)
 
 
-#: the learned retriever's defaults, as the method descriptions below state them
-_LEARNED = learned_retriever()
 _LEARNED_CONTRAST = ("without contrast" if not _LEARNED.contrast else "with contrast" if not _LEARNED.contrast_margin
                      else f"with contrast (margin {_LEARNED.contrast_margin:g})")
 _LEARNED_COHORT = "" if _LEARNED.cohort_weight == 1 else f"{_LEARNED.cohort_weight:g} × "
