@@ -128,13 +128,14 @@ def test_dim_weights_benchmark_table_and_a_real_run(tmp_path):
     """benchmarks/dim_weights.py: its table's means, margins and counts, then one real target
     end to end on a tiny synthetic corpus (the four torchgesture settings through the protocol;
     the corpus is too small for held-out search sessions, so this only checks that it runs)."""
+    saved_path = sys.path[:]  # dim_weights.py puts benchmarks/ on the path itself too
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         spec = importlib.util.spec_from_file_location("dim_weights", ROOT / "benchmarks" / "dim_weights.py")
         dw = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(dw)
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+    finally:  # else benchmarks/render.py shadows the render package for the tests after this one
+        sys.path[:] = saved_path
 
     def row(label, plain, weighted, mass, sdtw):
         return {"label": label, "tg": [0.5, plain], "tg weighted": [0.6, weighted], "tg no contrast": [0.5, plain],
