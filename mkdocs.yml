@@ -54,5 +54,6 @@ nav:
   - Learned retrieval: learned-retrieval.md
   - Results: results.md
   - Retrieval vs peers: results-peers.md
+  - Retrieval vs peers, more corpora: results-heldout.md
   - Benchmarks: benchmarks.md
   - API reference: api.md

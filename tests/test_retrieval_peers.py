@@ -3,6 +3,7 @@ find a planted pattern, and their suppression keeps matches an exclusion zone ap
 from __future__ import annotations
 
 import importlib.util
+import pickle
 import sys
 from pathlib import Path
 
@@ -75,6 +76,21 @@ def test_sdtw_finds_the_planted_pattern_with_its_span(rp, data):
     assert top[-1].score > max(s.score for s in spans if s not in top)
 
 
+def _load_benchmark(name: str):
+    """``benchmarks/<name>.py`` as a module. The scripts put benchmarks/ on ``sys.path`` (some of
+    them twice), so the whole path is restored afterwards: else benchmarks/render.py shadows the
+    render package for the tests after this one."""
+    saved_path = sys.path[:]
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path[:] = saved_path
+    return module
+
+
 def _rows(f: dict[str, float], labels=("a", "b")):
     from torchgesture.evaluate import PRF
 
@@ -128,14 +144,7 @@ def test_dim_weights_benchmark_table_and_a_real_run(tmp_path):
     """benchmarks/dim_weights.py: its table's means, margins and counts, then one real target
     end to end on a tiny synthetic corpus (the four torchgesture settings through the protocol;
     the corpus is too small for held-out search sessions, so this only checks that it runs)."""
-    saved_path = sys.path[:]  # dim_weights.py puts benchmarks/ on the path itself too
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        spec = importlib.util.spec_from_file_location("dim_weights", ROOT / "benchmarks" / "dim_weights.py")
-        dw = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(dw)
-    finally:  # else benchmarks/render.py shadows the render package for the tests after this one
-        sys.path[:] = saved_path
+    dw = _load_benchmark("dim_weights")
 
     def row(label, plain, weighted, mass, sdtw):
         return {"label": label, "tg": [0.5, plain], "tg weighted": [0.6, weighted], "tg no contrast": [0.5, plain],
@@ -208,3 +217,52 @@ def test_peers_on_another_input_and_the_margin_over_the_best_of_them(rp, tmp_pat
     truth = rp.read_csv(corpus / "truth.csv")
     _, direct, _ = rp.protocol(cands, durations, truth, "so_what", tune, search)
     assert row["prf"]["MASS kinematic"] == direct
+
+
+def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(tmp_path, monkeypatch):
+    """benchmarks/heldout_corpora.py: each run adds the corpora it has not scored to the saved rows
+    (a corpus already saved is not rescored), and the page gives every corpus's margin over the
+    best peer on either input, their mean and how many reach +0.1."""
+    ho = _load_benchmark("heldout_corpora")
+    peers = {"MASS": 0.5, "sDTW": 0.55, "MASS kinematic": 0.4, "sDTW kinematic": 0.6}
+    learned = {1: 0.75, 2: 0.65, 3: 0.85}  # margins over the best peer (0.6): +0.15, +0.05, +0.25
+    scored = []
+
+    def fake_rows(work, root, seed, jobs):
+        scored.append(seed)
+        return [r | {"time": {}, "n_candidates": {}}
+                for r in _rows({"tg": 0.6, "tg no contrast": 0.6, "tg learned": learned[seed], **peers})]
+
+    monkeypatch.setattr(ho, "corpus_rows", fake_rows)
+    monkeypatch.setattr(ho, "PAGE", tmp_path / "page.md")
+    args = ["--work", str(tmp_path), "--bandai-root", str(tmp_path)]
+    ho.main(["--seeds", "1,2", *args])
+    ho.main(["--seeds", "2-3", *args])
+    assert scored == [1, 2, 3]
+    page = (tmp_path / "page.md").read_text()
+    assert "**tg learned**: mean margin **+0.150**" in page and "≥ +0.1 on 2 of 3 corpora" in page
+    assert "**tg**: mean margin **+0.000**" in page and "seeds 1–3 of" in page
+    assert "| 2 | 0.600 | 0.600 | 0.650 | 0.500 | 0.550 | 0.400 | 0.600 | +0.000 | +0.050 |" in page
+    assert "training draws" not in page
+
+    # --draws adds the other training draws of the learned retriever to the saved corpora
+    draws = dict(zip(ho.TRAINING_SEEDS, (0.70, 0.80)))  # margins +0.10 and +0.20 on every corpus
+
+    def fake_targets(calls, jobs):
+        assert all(c["only"] == tuple(ho.TRAINING_SEEDS) for c in calls)
+        return [_rows(draws, labels=(c["label"],))[0] | {"time": {}, "n_candidates": {}} for c in calls]
+
+    monkeypatch.setattr(ho, "run_targets", fake_targets)
+    for rows in pickle.loads((tmp_path / "heldout_rows.pkl").read_bytes())["seeds"].values():
+        assert all(set(r["prf"]).isdisjoint(ho.TRAINING_SEEDS) for r in rows)
+    (tmp_path / "page.md").unlink()
+    ho.main(["--draws", "--seeds", "", *args])
+    page = (tmp_path / "page.md").read_text()
+    assert scored == [1, 2, 3] and "mean margin **+0.150**" in page
+    first, second = ho.TRAINING_SEEDS
+    assert (f"the default +0.150, `learned_retriever(seed={ho.TRAINING_SEEDS[first]['seed']})` +0.100, "
+            f"`learned_retriever(seed={ho.TRAINING_SEEDS[second]['seed']})` +0.200): mean margin **+0.150**") in page
+    ho.main(["--from-cache", *args])
+    assert "training draws" in (tmp_path / "page.md").read_text()
+    with pytest.raises(SystemExit):
+        ho.main(["--from-cache", "--work", str(tmp_path / "empty")])
