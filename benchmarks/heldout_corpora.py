@@ -9,7 +9,7 @@ features) on the corpora of other seeds, ``build_bandai_corpus(seed=k)``, none o
 choose a setting, and writes ``docs/results-heldout.md``.
 
     python benchmarks/heldout_corpora.py --seeds 26-35 --jobs 2   # ~30 min on 2 cores
-    python benchmarks/heldout_corpora.py --draws --jobs 2         # + the learned retriever's other draws, ~35 min
+    python benchmarks/heldout_corpora.py --draws --jobs 2         # + the learned retriever's other draws, ~45 min
     python benchmarks/heldout_corpora.py --from-cache             # rewrite the page from the saved rows
 
 Rows are saved per corpus in ``--work/heldout_rows.pkl``: a later run with other seeds adds to
@@ -68,9 +68,10 @@ def corpus_rows(work: Path, root: str, seed: int, jobs: int) -> list[dict]:
     return rows
 
 
-def add_draws(work: Path, seeds: dict[int, list[dict]], jobs: int) -> list[int]:
+def add_draws(work: Path, seeds: dict[int, list[dict]], jobs: int, save=lambda: None) -> list[int]:
     """Score the learned retriever's other training draws (:data:`TRAINING_SEEDS`) on every saved
-    corpus whose rows lack them, in place; returns those corpora's seeds."""
+    corpus whose rows lack them, in place, calling ``save()`` after each corpus; returns those
+    corpora's seeds."""
     added = []
     for seed, rows in seeds.items():
         if all(m in r["prf"] for r in rows for m in TRAINING_SEEDS):
@@ -85,6 +86,7 @@ def add_draws(work: Path, seeds: dict[int, list[dict]], jobs: int) -> list[int]:
             print(f"bandai seed {seed} {row['label']}: " + ", ".join(f"{m} F {new['prf'][m].f:.2f}" for m in TRAINING_SEEDS),
                   file=sys.stderr, flush=True)
         added.append(seed)
+        save()
     return added
 
 
@@ -116,8 +118,8 @@ The methods and the protocol of [Retrieval vs peers](results-peers.md#protocol),
 {len(seeds)} more Bandai-Namco corpora: seeds {_seed_names(seeds)} of
 `build_bandai_corpus(seed=k)` (another draw of the 6 example clips per target, the other clips
 shuffled over other tune and search streams). `tg learned` is the learned retriever's default
-draw (`learned_retriever()`; its other draws, when run with `--draws`, are in the last line
-below). Margin = the mean search F over the six targets minus that of the best of
+draw (`learned_retriever()`); after a run with `--draws`, the list below ends with its margin over
+its three training draws. Margin = the mean search F over the six targets minus that of the best of
 MASS and sDTW on the angles or the kinematic features, on that corpus.
 
 {summary(seeds)}
@@ -159,8 +161,8 @@ def main(argv=None) -> None:
                 continue
             saved["seeds"][seed] = corpus_rows(args.work, args.bandai_root, seed, args.jobs)
             _save(cache, saved)
-        if args.draws and add_draws(args.work, saved["seeds"], args.jobs):
-            _save(cache, saved)
+        if args.draws:
+            add_draws(args.work, saved["seeds"], args.jobs, save=lambda: _save(cache, saved))
     if not saved["seeds"]:
         p.error(f"{cache}: no saved rows; run without --from-cache first")
     seeds = dict(sorted(saved["seeds"].items()))

@@ -243,7 +243,7 @@ def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(
     assert "**tg learned**: mean margin **+0.150**" in page and "≥ +0.1 on 2 of 3 corpora" in page
     assert "**tg**: mean margin **+0.000**" in page and "seeds 1–3 of" in page
     assert "| 2 | 0.600 | 0.600 | 0.650 | 0.500 | 0.550 | 0.400 | 0.600 | +0.000 | +0.050 |" in page
-    assert "training draws" not in page
+    assert "**tg learned over its" not in page
 
     # --draws adds the other training draws of the learned retriever to the saved corpora
     draws = dict(zip(ho.TRAINING_SEEDS, (0.70, 0.80)))  # margins +0.10 and +0.20 on every corpus
@@ -263,6 +263,6 @@ def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(
     assert (f"the default +0.150, `learned_retriever(seed={ho.TRAINING_SEEDS[first]['seed']})` +0.100, "
             f"`learned_retriever(seed={ho.TRAINING_SEEDS[second]['seed']})` +0.200): mean margin **+0.150**") in page
     ho.main(["--from-cache", *args])
-    assert "training draws" in (tmp_path / "page.md").read_text()
+    assert "**tg learned over its 3 training draws**" in (tmp_path / "page.md").read_text()
     with pytest.raises(SystemExit):
         ho.main(["--from-cache", "--work", str(tmp_path / "empty")])
