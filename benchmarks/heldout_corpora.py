@@ -13,7 +13,8 @@ choose a setting, and writes ``docs/results-heldout.md``.
     python benchmarks/heldout_corpora.py --from-cache             # rewrite the page from the saved rows
 
 Rows are saved per corpus in ``--work/heldout_rows.pkl``: a later run with other seeds adds to
-them, and an interrupted run keeps the corpora it finished.
+them, and an interrupted run keeps the corpora it finished. The page shows the saved rows only, so
+on a machine without them (``--work`` is under /tmp) rerun the seeds it shows along with new ones.
 """
 from __future__ import annotations
 
