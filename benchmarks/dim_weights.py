@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -167,8 +166,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)  # small per-session ops; the peers pin numba to one thread as well
-    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average {load}"
+    machine = rp.machine_description()
     t0 = time.perf_counter()
     parts = []
     if args.bandai_seeds:

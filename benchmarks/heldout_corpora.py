@@ -22,7 +22,6 @@ import argparse
 import datetime
 import os
 import pickle
-import platform
 import sys
 from pathlib import Path
 
@@ -32,7 +31,6 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 from retrieval_peers import (  # noqa: E402
-    BANDAI_TARGETS,
     TG_METHODS,
     TRAINING_SEEDS,
     _bandai_split,
@@ -41,32 +39,16 @@ from retrieval_peers import (  # noqa: E402
     _seed_list,
     _seed_names,
     _training_seed_margins,
+    machine_description,
+    merge_rows,
     run_targets,
+    seed_rows,
     seeds_table,
 )
 
 from torchgesture.io._atomic import atomic_path  # noqa: E402
 
 PAGE = ROOT.parent / "docs" / "results-heldout.md"
-
-
-def corpus_rows(work: Path, root: str, seed: int, jobs: int) -> list[dict]:
-    """Every end-to-end method on the six targets of the corpus of ``seed`` (built in ``work`` when missing)."""
-    from torchgesture.datasets.bandai import build_bandai_corpus
-
-    corpus = work / f"bandai-seed{seed}"
-    if not (corpus / "truth.csv").exists():
-        build_bandai_corpus(corpus, root, seed=seed)
-    tune, search = _bandai_split(corpus)
-    calls = [{"corpus": corpus, "label": label, "region": "hands", "tune": tune, "search": search,
-              "ablation": False, "variants": False, "training_seeds": False} for label in BANDAI_TARGETS]
-    rows = []
-    for label, row in zip(BANDAI_TARGETS, run_targets(calls, jobs)):
-        row.pop("peer_inputs")
-        rows.append(row)
-        print(f"bandai seed {seed} {label}: " + ", ".join(f"{m} F {v.f:.2f}" for m, v in row["prf"].items()),
-              file=sys.stderr, flush=True)
-    return rows
 
 
 def add_draws(work: Path, seeds: dict[int, list[dict]], jobs: int, save=lambda: None) -> list[int]:
@@ -82,8 +64,7 @@ def add_draws(work: Path, seeds: dict[int, list[dict]], jobs: int, save=lambda: 
         calls = [{"corpus": corpus, "label": r["label"], "region": "hands", "tune": tune, "search": search,
                   "only": tuple(TRAINING_SEEDS)} for r in rows]
         for row, new in zip(rows, run_targets(calls, jobs)):
-            for key in ("prf", "tune", "time", "n_candidates"):
-                row[key].update(new[key])
+            merge_rows(row, new)
             print(f"bandai seed {seed} {row['label']}: " + ", ".join(f"{m} F {new['prf'][m].f:.2f}" for m in TRAINING_SEEDS),
                   file=sys.stderr, flush=True)
         added.append(seed)
@@ -154,13 +135,12 @@ def main(argv=None) -> None:
         if not Path(args.bandai_root).is_dir():
             p.error(f"{args.bandai_root}: no Bandai-Namco directory (set --bandai-root or TORCHGESTURE_DATA)")
         args.work.mkdir(parents=True, exist_ok=True)
-        load = " ".join(f"{v:.2f}" for v in os.getloadavg())
-        saved["machine"] = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average {load} at the start"
+        saved["machine"] = machine_description() + " at the start"
         saved["date"] = datetime.date.today().isoformat()
         for seed in args.seeds:
             if seed in saved["seeds"]:
                 continue
-            saved["seeds"][seed] = corpus_rows(args.work, args.bandai_root, seed, args.jobs)
+            saved["seeds"].update(seed_rows(args, [seed], training_seeds=False))
             _save(cache, saved)
         if args.draws:
             add_draws(args.work, saved["seeds"], args.jobs, save=lambda: _save(cache, saved))

@@ -548,9 +548,10 @@ def run_targets(calls: list[dict], jobs: int = 1):
         yield from pool.map(_run_target_call, calls)
 
 
-def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
+def seed_rows(args, seeds: list[int], training_seeds: bool = True) -> dict[int, list[dict]]:
     """The end-to-end methods on the Bandai-Namco corpus of every seed in ``seeds`` (built in
-    ``--work`` when missing; no ablation, no variants)."""
+    ``--work`` when missing; no ablation, no variants; ``training_seeds``: also the learned
+    retriever's other draws, :data:`TRAINING_SEEDS`)."""
     from torchgesture.datasets.bandai import build_bandai_corpus
 
     out = {}
@@ -561,7 +562,7 @@ def seed_rows(args, seeds: list[int]) -> dict[int, list[dict]]:
         tune, search = _bandai_split(corpus)
         rows = []
         calls = [{"corpus": corpus, "label": label, "region": "hands", "tune": tune, "search": search,
-                  "ablation": False, "variants": False} for label in BANDAI_TARGETS]
+                  "ablation": False, "variants": False, "training_seeds": training_seeds} for label in BANDAI_TARGETS]
         for label, row in zip(BANDAI_TARGETS, run_targets(calls, args.jobs)):
             rows.append(row)
             rows[-1].pop("peer_inputs")
@@ -580,6 +581,18 @@ def _bandai_split(corpus: Path) -> tuple[list[str], list[str]]:
     return [n for n in stems if n.startswith("bandai_tune")], [n for n in stems if n.startswith("bandai_search")]
 
 
+def merge_rows(row: dict, new: dict) -> None:
+    """Put the methods of ``new`` (a :func:`run_target` row with ``only``) into the saved ``row``."""
+    for key in ("prf", "tune", "time", "n_candidates"):
+        row[key].update(new[key])
+
+
+def machine_description() -> str:
+    """The processor, the core count and the load average now, for a page's "measured on" line."""
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average {load}"
+
+
 def refresh(args, saved: dict, methods: tuple[str, ...]) -> None:
     """Rerun ``methods`` on every corpus of a saved full run and put their rows in place (the peers,
     the ablation and the other methods keep their saved rows: they do not depend on ``methods``)."""
@@ -592,8 +605,7 @@ def refresh(args, saved: dict, methods: tuple[str, ...]) -> None:
     for name, rows, corpus, tune, search, regions in jobs:
         for row in rows:
             new = run_target(corpus, row["label"], regions[row["label"]], tune, search, only=methods)
-            for key in ("prf", "tune", "time", "n_candidates"):
-                row[key].update(new[key])
+            merge_rows(row, new)
             print(f"{name} {row['label']}: " + ", ".join(f"{m} F {new['prf'][m].f:.2f} ({new['time'][m]:.0f} s)"
                                                        for m in methods), file=sys.stderr, flush=True)
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
@@ -697,8 +709,7 @@ def main(argv=None) -> None:
 
     with _one_numba_thread():
         stumpy.mass(np.arange(4.0), np.sin(np.arange(64.0)))  # compile numba now, not inside the first timing
-    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load average {load}"
+    machine = machine_description()
     started = datetime.date.today().isoformat()
     print(f"{machine}; torch {torch.__version__}, stumpy {stumpy.__version__}\n", flush=True)
     results, sweep = {}, None

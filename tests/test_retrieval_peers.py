@@ -228,12 +228,13 @@ def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(
     learned = {1: 0.75, 2: 0.65, 3: 0.85}  # margins over the best peer (0.6): +0.15, +0.05, +0.25
     scored = []
 
-    def fake_rows(work, root, seed, jobs):
-        scored.append(seed)
-        return [r | {"time": {}, "n_candidates": {}}
-                for r in _rows({"tg": 0.6, "tg no contrast": 0.6, "tg learned": learned[seed], **peers})]
+    def fake_rows(args, seeds, training_seeds=True):
+        assert not training_seeds and len(seeds) == 1
+        scored.append(seeds[0])
+        return {seeds[0]: [r | {"time": {}, "n_candidates": {}}
+                           for r in _rows({"tg": 0.6, "tg no contrast": 0.6, "tg learned": learned[seeds[0]], **peers})]}
 
-    monkeypatch.setattr(ho, "corpus_rows", fake_rows)
+    monkeypatch.setattr(ho, "seed_rows", fake_rows)
     monkeypatch.setattr(ho, "PAGE", tmp_path / "page.md")
     args = ["--work", str(tmp_path), "--bandai-root", str(tmp_path)]
     ho.main(["--seeds", "1,2", *args])
