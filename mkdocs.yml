@@ -54,6 +54,6 @@ nav:
   - Learned retrieval: learned-retrieval.md
   - Results: results.md
   - Retrieval vs peers: results-peers.md
-  - Retrieval vs peers, more corpora: results-heldout.md
+  - "Retrieval vs peers, every held-out corpus (verdict)": results-heldout.md
   - Benchmarks: benchmarks.md
   - API reference: api.md

@@ -14,6 +14,7 @@ Sections, in page order (each a ``<!-- BEGIN name -->`` block written by ``bench
 - ``few-examples``: the few-example study (:mod:`torchgesture.few_examples`) on the 10-minute
   seed-1 synthetic corpus and on the Bandai-Namco streams (``--data``; skipped without them);
 - ``peers``: ``benchmarks/retrieval_peers.py``;
+- ``heldout``: ``benchmarks/heldout_corpora.py`` (issue #3's verdict over every held-out corpus);
 - ``synthesis``: ``benchmarks/synthesis_eval.py``.
 
 The first three are in this file (``--section NAME`` runs one); every section runs in its own
@@ -37,7 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 #: Section name → script (None: a section of this file), in page order.
 SECTIONS = {"table2": None, "discourse": None, "few-examples": None,
-            "peers": "benchmarks/retrieval_peers.py", "synthesis": "benchmarks/synthesis_eval.py"}
+            "peers": "benchmarks/retrieval_peers.py", "heldout": "benchmarks/heldout_corpora.py",
+            "synthesis": "benchmarks/synthesis_eval.py"}
 #: The regions of the paper's gestures, in the demo's order.
 SYNTH_GESTURES = {"head": ("shake", "nod"), "hands": ("so_what", "to_fro", "regress")}
 BANDAI_TARGETS = ("wave_both", "wave_left", "wave_right", "bye", "byebye", "guide")

@@ -219,34 +219,39 @@ def test_peers_on_another_input_and_the_margin_over_the_best_of_them(rp, tmp_pat
     assert row["prf"]["MASS kinematic"] == direct
 
 
-def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(tmp_path, monkeypatch):
+def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(tmp_path, monkeypatch, capsys):
     """benchmarks/heldout_corpora.py: each run adds the corpora it has not scored to the saved rows
-    (a corpus already saved is not rescored), and the page gives every corpus's margin over the
-    best peer on either input, their mean and how many reach +0.1."""
+    (a corpus already saved is not rescored), the pages give every corpus's margin over the best
+    peer on either input, their mean and how many reach +0.1, and ``--draws`` adds the learned
+    retriever's other draws on the corpora of ``--seeds`` only."""
     ho = _load_benchmark("heldout_corpora")
     peers = {"MASS": 0.5, "sDTW": 0.55, "MASS kinematic": 0.4, "sDTW kinematic": 0.6}
-    learned = {1: 0.75, 2: 0.65, 3: 0.85}  # margins over the best peer (0.6): +0.15, +0.05, +0.25
+    learned = {6: 0.75, 7: 0.65, 8: 0.85}  # margins over the best peer (0.6): +0.15, +0.05, +0.25
     scored = []
 
-    def fake_rows(args, seeds, training_seeds=True):
-        assert not training_seeds and len(seeds) == 1
+    def fake_rows(args, seeds, training_seeds=True, targets=None):
+        assert not training_seeds and len(seeds) == 1 and targets is None
         scored.append(seeds[0])
         return {seeds[0]: [r | {"time": {}, "n_candidates": {}}
                            for r in _rows({"tg": 0.6, "tg no contrast": 0.6, "tg learned": learned[seeds[0]], **peers})]}
 
     monkeypatch.setattr(ho, "seed_rows", fake_rows)
     monkeypatch.setattr(ho, "PAGE", tmp_path / "page.md")
+    monkeypatch.setattr(ho, "RESULTS", tmp_path / "results.md")
     args = ["--work", str(tmp_path), "--bandai-root", str(tmp_path)]
-    ho.main(["--seeds", "1,2", *args])
-    ho.main(["--seeds", "2-3", *args])
-    assert scored == [1, 2, 3]
+    ho.main(["--seeds", "6,7", *args])
+    ho.main(["--seeds", "7-8", *args])
+    assert scored == [6, 7, 8]
     page = (tmp_path / "page.md").read_text()
     assert "**tg learned**: mean margin **+0.150**" in page and "≥ +0.1 on 2 of 3 corpora" in page
-    assert "**tg**: mean margin **+0.000**" in page and "seeds 1–3 of" in page
-    assert "| 2 | 0.600 | 0.600 | 0.650 | 0.500 | 0.550 | 0.400 | 0.600 | +0.000 | +0.050 |" in page
-    assert "**tg learned over its" not in page
+    assert "**tg**: mean margin **+0.000**" in page and "seeds 6–8 of" in page
+    assert "| 7 | 0.600 | 0.600 | 0.650 | 0.500 | 0.550 | 0.400 | 0.600 | +0.000 | +0.050 |" in page
+    # +0.150 clears the goal, but the learned retriever's other draws are unmeasured
+    assert "**tg learned over its" not in page and "**Not met**" in page and "not measured" in page
+    results = (tmp_path / "results.md").read_text()
+    assert "<!-- BEGIN heldout -->" in results and "**Not met**" in results
 
-    # --draws adds the other training draws of the learned retriever to the saved corpora
+    # --draws adds the other training draws of the learned retriever to the corpora of --seeds
     draws = dict(zip(ho.TRAINING_SEEDS, (0.70, 0.80)))  # margins +0.10 and +0.20 on every corpus
 
     def fake_targets(calls, jobs):
@@ -257,13 +262,61 @@ def test_heldout_corpora_adds_corpora_to_its_saved_rows_and_reports_the_margins(
     for rows in pickle.loads((tmp_path / "heldout_rows.pkl").read_bytes())["seeds"].values():
         assert all(set(r["prf"]).isdisjoint(ho.TRAINING_SEEDS) for r in rows)
     (tmp_path / "page.md").unlink()
-    ho.main(["--draws", "--seeds", "", *args])
+    ho.main(["--draws", "--seeds", "6,8", *args])
     page = (tmp_path / "page.md").read_text()
-    assert scored == [1, 2, 3] and "mean margin **+0.150**" in page
+    saved = pickle.loads((tmp_path / "heldout_rows.pkl").read_bytes())["seeds"]
+    assert [k for k, rows in saved.items() if ho._has_draws(rows)] == [6, 8] and scored == [6, 7, 8]
     first, second = ho.TRAINING_SEEDS
-    assert (f"the default +0.150, `learned_retriever(seed={ho.TRAINING_SEEDS[first]['seed']})` +0.100, "
-            f"`learned_retriever(seed={ho.TRAINING_SEEDS[second]['seed']})` +0.200): mean margin **+0.150**") in page
+    # on seeds 6 and 8 the default's margin is +0.200; the draws +0.100 and +0.200
+    assert ("on the 2 corpora whose rows hold them (seeds 6, 8): the default +0.200, "
+            f"`learned_retriever(seed={ho.TRAINING_SEEDS[first]['seed']})` +0.100, "
+            f"`learned_retriever(seed={ho.TRAINING_SEEDS[second]['seed']})` +0.200: mean margin **+0.167**") in page
+    assert "**Met**" in page and "mean margin **+0.150**" in page
     ho.main(["--from-cache", *args])
     assert "**tg learned over its 3 training draws**" in (tmp_path / "page.md").read_text()
+    assert "**Met**" in (tmp_path / "results.md").read_text()
     with pytest.raises(SystemExit):
         ho.main(["--from-cache", "--work", str(tmp_path / "empty")])
+    with pytest.raises(SystemExit):  # development corpora never enter the verdict
+        ho.main(["--seeds", "4-7", *args])
+    assert scored == [6, 7, 8]
+
+    # --quick: one target of the first corpus, printed; nothing saved or written
+    quick = []
+    monkeypatch.setattr(ho, "seed_rows", lambda args, seeds, training_seeds=True, targets=None: quick.append(
+        (seeds, training_seeds, targets)) or {seeds[0]: _rows({"tg": 0.6, "tg no contrast": 0.6, "tg learned": 0.7,
+                                                              **peers}, labels=targets)})
+    before = {q.name: q.read_bytes() for q in tmp_path.iterdir() if q.is_file()}
+    ho.main(["--quick", "--seeds", "9-10", *args])
+    assert quick == [([9], False, ("wave_right",))]
+    assert before == {q.name: q.read_bytes() for q in tmp_path.iterdir() if q.is_file()}
+    assert "| wave_right |" in capsys.readouterr().out
+
+
+def test_heldout_verdict_rules(tmp_path):
+    """heldout_corpora.verdict: the best torchgesture method's mean margin must reach +0.1 and, for
+    the learned retriever, so must its mean over the training draws where they are measured; the
+    peers benchmark's five corpora and the confirmatory ten are stated when all are present."""
+    ho = _load_benchmark("heldout_corpora")
+    first, second = ho.TRAINING_SEEDS
+    base = {"tg": 0.6, "tg no contrast": 0.6, "MASS": 0.5, "sDTW": 0.55}
+
+    def corpus(learned, *others):
+        return _rows({**base, "tg learned": learned, **dict(zip((first, second), others))})
+
+    seeds = {k: corpus(0.70, 0.60, 0.62) for k in ho.BENCHMARK_SEEDS}  # +0.15; draws +0.05, +0.07
+    met, words = ho.verdict(seeds)
+    assert not met and "mean margin **+0.090**" in words  # (0.15 + 0.05 + 0.07) / 3
+    assert "On the peers benchmark's five corpora" in words and "confirmatory" not in words
+    seeds = {k: corpus(0.70, 0.66, 0.68) for k in ho.BENCHMARK_SEEDS}  # draws +0.11, +0.13
+    met, words = ho.verdict(seeds)
+    assert met and "tg learned +0.150 (standard error 0.000; ≥ +0.1 on 5 of 5 corpora)" in words
+    seeds |= {k: _rows({**base, "tg learned": 0.60}) for k in ho.CONFIRMATORY_SEEDS}  # +0.05, no draws
+    met, words = ho.verdict(seeds)
+    assert not met and "tg learned +0.083 (" in words and "≥ +0.1 on 5 of 15 corpora" in words
+    assert "seeds 26–35), tg learned's margin is +0.050" in words
+    assert "on the 5 corpora whose rows hold them (seeds 0, 6–9)" in words
+    # the plain retriever can meet it alone, with no draws to measure
+    met, words = ho.verdict({6: _rows({**base, "tg": 0.70, "tg learned": 0.6})})
+    assert met and "not measured" not in words
+
