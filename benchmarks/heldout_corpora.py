@@ -4,7 +4,7 @@ corpus but the development ones.
 The peers benchmark measures everything (variants, ablation, exclusion zones) on the corpus of
 seed 0 and the end-to-end methods on four more (seeds 6–9). One corpus's bye, byebye and guide F
 rest on 4–5 search clips each, so a mean over five corpora moves by several hundredths with the
-draw of the corpora (its standard error is about 0.05). This script runs the same methods under the
+draw of the corpora (its standard error is about 0.06). This script runs the same methods under the
 same protocol (``retrieval_peers.run_target`` without the variants, the ablation and the other
 training draws: ``tg``, ``tg no contrast``, ``tg learned`` and MASS and sDTW on the angles and on
 the kinematic features) on the corpora ``build_bandai_corpus(seed=k)`` of every seed but the
@@ -144,8 +144,7 @@ def verdict(seeds: dict[int, list[dict]]) -> tuple[bool, str]:
         words.append(f"It must reach +0.1 over its {len(draws)} training draws too: on the {len(with_draws)} corpora "
                      f"whose rows hold them (seeds {_seed_names(with_draws)}), " + _draws_list(draws)
                      + " ([training seeds](results-heldout.md#training-seeds-of-the-learned-retriever)).")
-    for name, subset in (("the peers benchmark's five corpora ([Retrieval vs peers](results-peers.md#across-"
-                          "corpus-seeds))", BENCHMARK_SEEDS),
+    for name, subset in (("the five corpora of [Retrieval vs peers](results-peers.md#across-corpus-seeds)", BENCHMARK_SEEDS),
                          ("the ten corpora of session 26's confirmatory test, written before they were built",
                           CONFIRMATORY_SEEDS)):
         if all(k in seeds for k in subset):
@@ -175,11 +174,13 @@ angles or the kinematic features, on that corpus.
 {words}
 
 Why over these corpora: over the peers benchmark's five corpora the margin has a standard error of
-about 0.05, and those five fell at the low end of the 25 corpora measured in session 26
+about 0.06, and those five fell at the low end of the 25 corpora measured in session 26
 ([learned retrieval, session 26](learned-retrieval.md#contrast-chosen-from-the-examples-the-examples-own-level-and-the-margin-on-more-corpora-session-26)).
 Session 27 took the verdict over every corpus but the development ones, a change made after
-seeing the five corpora's result; so the five corpora's figure and that of the confirmatory test
-(written before its corpora were built) are stated beside it.
+seeing the five corpora's result and written down before the rows of seeds 10–15 existed
+([session 27](learned-retrieval.md#the-verdict-over-every-held-out-corpus-session-27)); so the five
+corpora's figure and that of the confirmatory test (written before its corpora were built) are
+stated beside it.
 
 ## Every corpus
 

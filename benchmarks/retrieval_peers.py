@@ -44,7 +44,8 @@ torchgesture's own reduced streams, multi-scale segments and prefilter survivors
 
 Also measured: retriever variants (:data:`TG_VARIANTS`: Zhou's step weights, wider kernels, frame velocities appended)
 and the peers at other exclusion zones (:func:`exclusion_sweep`); then the end-to-end methods on the
-Bandai-Namco corpora of ``--bandai-seeds`` more seeds (:func:`seed_rows`), whose mean decides the verdict. The full run writes
+Bandai-Namco corpora of ``--bandai-seeds`` more seeds (:func:`seed_rows`), whose mean gives this benchmark's verdict
+(seeds 0 and 6–9 by default; issue #3's own verdict, over every corpus but the development ones, is ``heldout_corpora.py``'s). The full run writes
 ``docs/results-peers.md`` and the ``peers`` section of ``docs/results.md`` and keeps its rows in
 ``--work``; ``--from-cache`` rewrites both from them without scoring.
 """

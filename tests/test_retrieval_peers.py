@@ -307,7 +307,7 @@ def test_heldout_verdict_rules(tmp_path):
     seeds = {k: corpus(0.70, 0.60, 0.62) for k in ho.BENCHMARK_SEEDS}  # +0.15; draws +0.05, +0.07
     met, words = ho.verdict(seeds)
     assert not met and "mean margin **+0.090**" in words  # (0.15 + 0.05 + 0.07) / 3
-    assert "On the peers benchmark's five corpora" in words and "confirmatory" not in words
+    assert "On the five corpora of [Retrieval vs peers]" in words and "confirmatory" not in words
     seeds = {k: corpus(0.70, 0.66, 0.68) for k in ho.BENCHMARK_SEEDS}  # draws +0.11, +0.13
     met, words = ho.verdict(seeds)
     assert met and "tg learned +0.150 (standard error 0.000; ≥ +0.1 on 5 of 5 corpora)" in words
