@@ -74,7 +74,7 @@ def _draw_margins(seeds: dict[int, list[dict]]) -> tuple[dict[int, list[dict]], 
     """The corpora whose rows hold the learned retriever's other training draws, and its mean
     margin per draw over them ({} when none do)."""
     with_draws = {k: rows for k, rows in seeds.items() if _has_draws(rows)}
-    return with_draws, (_training_seed_margins(with_draws) if with_draws else {})
+    return with_draws, _training_seed_margins(with_draws)
 
 
 def add_draws(work: Path, seeds: dict[int, list[dict]], jobs: int, save=lambda: None, only=None) -> list[int]:
@@ -237,10 +237,11 @@ def main(argv=None) -> None:
     if development:
         p.error(f"--seeds {_seed_names(development)}: development corpora (the learned retriever's settings were "
                 f"chosen on seeds {_seed_names(DEVELOPMENT_SEEDS)}), never part of the verdict")
-    if not args.from_cache and not Path(args.bandai_root).is_dir():
-        p.error(f"{args.bandai_root}: no Bandai-Namco directory (set --bandai-root or TORCHGESTURE_DATA)")
-    if args.quick:
+    if not args.from_cache:
+        if not Path(args.bandai_root).is_dir():
+            p.error(f"{args.bandai_root}: no Bandai-Namco directory (set --bandai-root or TORCHGESTURE_DATA)")
         args.work.mkdir(parents=True, exist_ok=True)
+    if args.quick:
         quick = seed_rows(args, args.seeds[:1], training_seeds=False, targets=("wave_right",))
         print(seeds_table(quick), flush=True)
         return
@@ -250,7 +251,6 @@ def main(argv=None) -> None:
         with open(cache, "rb") as f:
             saved = pickle.load(f)
     if not args.from_cache:
-        args.work.mkdir(parents=True, exist_ok=True)
         saved["machine"] = machine_description() + " at the start"
         saved["date"] = datetime.date.today().isoformat()
         for seed in args.seeds:
